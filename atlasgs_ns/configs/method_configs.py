@@ -1,0 +1,77 @@
+"""nerfstudio method specifications `atlasgs`, `atlasgs-urban` and `atlasgs-small`."""
+
+from __future__ import annotations
+
+from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
+from nerfstudio.engine.optimizers import AdamOptimizerConfig
+from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
+from nerfstudio.engine.trainer import TrainerConfig
+from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
+from nerfstudio.plugins.types import MethodSpecification
+
+from atlasgs_ns.configs.presets import apply_overrides, load_preset
+from atlasgs_ns.data.datamanager import AtlasGSDatamanagerConfig
+from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
+from atlasgs_ns.model.atlasgs_model import AtlasGSModelConfig
+
+
+def _adam(lr: float, lr_final: float | None, max_steps: int) -> dict:
+    scheduler = None if lr_final is None else ExponentialDecaySchedulerConfig(lr_final=lr_final, max_steps=max_steps)
+    return {"optimizer": AdamOptimizerConfig(lr=lr, eps=1e-15), "scheduler": scheduler}
+
+
+def optimizers(max_steps: int) -> dict:
+    """Learning rates after Scaffold-GS (the paper: 'most learning rates are similar to Scaffold-GS')."""
+    return {
+        "offsets": _adam(0.01, 0.0001, max_steps),
+        "geometry_features": _adam(0.0075, None, max_steps),
+        "semantic_features": _adam(0.0075, None, max_steps),
+        "scaling": _adam(0.007, None, max_steps),
+        "opacity_mlp": _adam(0.002, 0.00002, max_steps),
+        "covariance_mlp": _adam(0.004, 0.004, max_steps),
+        "color_mlp": _adam(0.008, 0.00005, max_steps),
+        "semantic_mlp": _adam(0.004, 0.0001, max_steps),
+    }
+
+
+def build_trainer_config(method_name: str, scene_kind: str) -> TrainerConfig:
+    preset = load_preset(method_name)
+    steps = int(preset["max_num_iterations"])
+    model = apply_overrides(AtlasGSModelConfig(), preset.get("model", {}), "model")
+    dataparser = apply_overrides(AtlasGSDataParserConfig(), preset.get("datamanager", {}), "datamanager")
+    machine = MachineConfig()
+    if "machine_device_type" in preset:
+        machine.device_type = preset["machine_device_type"]
+    config = TrainerConfig(
+        method_name=method_name,
+        max_num_iterations=steps,
+        steps_per_save=int(preset.get("steps_per_save", 2000)),
+        steps_per_eval_batch=0,
+        steps_per_eval_image=int(preset.get("steps_per_eval_image", 500)),
+        steps_per_eval_all_images=int(preset.get("steps_per_eval_all_images", steps)),
+        mixed_precision=False,
+        machine=machine,
+        pipeline=VanillaPipelineConfig(
+            datamanager=AtlasGSDatamanagerConfig(dataparser=dataparser),
+            model=model,
+        ),
+        optimizers=optimizers(steps),
+        viewer=ViewerConfig(num_rays_per_chunk=1 << 15),
+        vis="viewer",
+    )
+    config.pipeline.model.scene_kind = scene_kind  # type: ignore[attr-defined]
+    return config
+
+
+atlasgs = MethodSpecification(
+    config=build_trainer_config("atlasgs", "indoor"),
+    description="AtlasGS: Atlanta-world guided implicit-structured 2D Gaussian surfels (indoor, paper scale).",
+)
+atlasgs_urban = MethodSpecification(
+    config=build_trainer_config("atlasgs-urban", "urban"),
+    description="AtlasGS for urban scenes: ground plane, no ceiling, K=5 surfels per anchor.",
+)
+atlasgs_small = MethodSpecification(
+    config=build_trainer_config("atlasgs-small", "indoor"),
+    description="AtlasGS, small CPU preset (coarse voxels, half resolution, torch rasterizer) for tests and demos.",
+)

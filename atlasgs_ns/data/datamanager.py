@@ -1,0 +1,47 @@
+"""Full-image datamanager that moves every map of a batch (not only the image) to the model's device."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, Tuple, Type
+
+import torch
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager, FullImageDatamanagerConfig
+
+from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
+from atlasgs_ns.data.dataset import AtlasGSDataset
+
+
+@dataclass
+class AtlasGSDatamanagerConfig(FullImageDatamanagerConfig):
+    _target: Type = field(default_factory=lambda: AtlasGSDatamanager)
+    dataparser: AtlasGSDataParserConfig = field(default_factory=AtlasGSDataParserConfig)
+
+
+def batch_to_device(batch: Dict, device) -> Dict:
+    return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+class AtlasGSDatamanager(FullImageDatamanager[AtlasGSDataset]):
+    config: AtlasGSDatamanagerConfig
+
+    @property
+    def dataset_type(self) -> Type[AtlasGSDataset]:
+        return AtlasGSDataset
+
+    def next_train(self, step: int) -> Tuple[Cameras, Dict]:
+        camera, data = super().next_train(step)
+        return camera, batch_to_device(data, self.device)
+
+    def next_eval(self, step: int) -> Tuple[Cameras, Dict]:
+        camera, data = super().next_eval(step)
+        return camera, batch_to_device(data, self.device)
+
+    def next_eval_image(self, step: int) -> Tuple[Cameras, Dict]:
+        camera, data = super().next_eval_image(step)
+        return camera, batch_to_device(data, self.device)
+
+    @property
+    def fixed_indices_eval_dataloader(self):
+        return [(camera, batch_to_device(data, self.device)) for camera, data in super().fixed_indices_eval_dataloader]

@@ -1,0 +1,221 @@
+"""The `atlasgs-data` dataparser: a scene folder in the v1 contract -> nerfstudio DataparserOutputs.
+
+Poses and SfM points are oriented, centred and scaled the way nerfstudio's COLMAP parser does it;
+the transform back to the original (metric, `sparse/0`) frame is kept in `dataparser_transform`,
+`dataparser_scale` and, for convenience, in metadata["to_original"] as a 4x4 matrix.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Literal, Optional, Type
+
+import numpy as np
+import torch
+from nerfstudio.cameras import camera_utils
+from nerfstudio.cameras.cameras import Cameras, CameraType
+from nerfstudio.data.dataparsers.base_dataparser import DataParser, DataParserConfig, DataparserOutputs
+from nerfstudio.data.scene_box import SceneBox
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from atlasgs_ns.data import contract
+from atlasgs_ns.data.colmap_model import ColmapModel, read_colmap_model
+
+MAP_FOLDERS = {"semantics": "semantics", "mono_depth": "depth_priors", "mono_normal": "normal_priors"}
+
+
+@dataclass
+class AtlasGSDataParserConfig(DataParserConfig):
+    """Reads a scene folder laid out as in the atlasgs_ns scene contract (README)."""
+
+    _target: Type = field(default_factory=lambda: AtlasGSDataParser)
+    data: Path = Path()
+    downscale_factor: int = 1
+    """Integer factor by which images and every per-image map are downscaled on load."""
+    orientation_method: Literal["pca", "up", "vertical", "none"] = "up"
+    center_method: Literal["poses", "focus", "none"] = "poses"
+    auto_scale_poses: bool = True
+    """Scale the scene so camera centres fit in [-1, 1], as nerfstudio's COLMAP parser does."""
+    scene_scale: float = 1.0
+    """Size of the scene box relative to the camera bounds (in the normalised frame)."""
+    eval_mode: Literal["interval", "all"] = "interval"
+    """'interval': every `eval_interval`-th image is held out for evaluation; 'all': train and eval on all."""
+    eval_interval: int = 8
+    load_semantics: bool = True
+    load_depth_priors: bool = True
+    load_normal_priors: bool = True
+
+
+def _stem(name: str) -> str:
+    return Path(name).stem
+
+
+def split_indices(num_images: int, eval_mode: str, eval_interval: int) -> Dict[str, np.ndarray]:
+    """Train/eval indices; with 'interval', image i is held out when i % eval_interval == 0."""
+    all_idx = np.arange(num_images)
+    if eval_mode == "all" or num_images < 2:
+        return {"train": all_idx, "val": all_idx, "test": all_idx}
+    if eval_interval < 2:
+        raise ValueError(f"eval_interval must be >= 2, got {eval_interval}")
+    eval_idx = all_idx[all_idx % eval_interval == 0]
+    train_idx = all_idx[all_idx % eval_interval != 0]
+    return {"train": train_idx, "val": eval_idx, "test": eval_idx}
+
+
+class AtlasGSDataParser(DataParser):
+    config: AtlasGSDataParserConfig
+
+    def _generate_dataparser_outputs(self, split: str = "train", **kwargs) -> DataparserOutputs:
+        scene = Path(self.config.data)
+        if not scene.is_dir():
+            raise contract.SceneDataError(f"{scene}: scene folder does not exist")
+        meta = contract.read_scene_json(scene)
+        sparse_dir = contract.find_sparse_dir(scene)
+        model = read_colmap_model(sparse_dir)
+        images_on_disk = contract.list_images(scene)
+
+        views = sorted(model.views, key=lambda v: v.name)
+        for view in views:
+            if _stem(view.name) not in images_on_disk:
+                raise contract.SceneDataError(
+                    f"{sparse_dir}: registered image '{view.name}' has no file images/{_stem(view.name)}.png|jpg"
+                )
+        unregistered = set(images_on_disk) - {_stem(v.name) for v in views}
+        if unregistered:
+            CONSOLE.print(f"[yellow]{len(unregistered)} image(s) in {scene / 'images'} are not in the COLMAP model and are ignored")
+
+        c2w_opengl = torch.from_numpy(np.stack([_opencv_w2c_to_opengl_c2w(v.world_to_camera) for v in views])).float()
+        poses, transform = camera_utils.auto_orient_and_center_poses(
+            c2w_opengl, method=self.config.orientation_method, center_method=self.config.center_method
+        )
+        scale = 1.0
+        if self.config.auto_scale_poses:
+            scale = 1.0 / float(torch.max(torch.abs(poses[:, :3, 3])).clamp_min(1e-8))
+        poses[:, :3, 3] *= scale
+
+        indices = split_indices(len(views), self.config.eval_mode, self.config.eval_interval)[split]
+        chosen = [views[i] for i in indices]
+        cameras = Cameras(
+            camera_to_worlds=poses[indices, :3, :4],
+            fx=torch.tensor([v.K[0, 0] for v in chosen], dtype=torch.float32)[:, None],
+            fy=torch.tensor([v.K[1, 1] for v in chosen], dtype=torch.float32)[:, None],
+            cx=torch.tensor([v.K[0, 2] for v in chosen], dtype=torch.float32)[:, None],
+            cy=torch.tensor([v.K[1, 2] for v in chosen], dtype=torch.float32)[:, None],
+            width=torch.tensor([v.width for v in chosen], dtype=torch.int32)[:, None],
+            height=torch.tensor([v.height for v in chosen], dtype=torch.int32)[:, None],
+            camera_type=CameraType.PERSPECTIVE,
+        )
+        factor = int(self.config.downscale_factor)
+        if factor < 1:
+            raise ValueError(f"downscale_factor must be >= 1, got {factor}")
+        if factor > 1:
+            cameras.rescale_output_resolution(scaling_factor=1.0 / factor, scale_rounding_mode="floor")
+
+        stems = [_stem(v.name) for v in chosen]
+        map_files = self._find_map_files(scene, stems)
+        aabb_half = self.config.scene_scale
+        points = self._points_metadata(model, transform, scale)
+        metadata = {
+            **points,
+            **map_files,
+            "sfm_observations": _observations(model, views, indices, factor),
+            "scene_kind": meta.kind,
+            "depth_prior_kind": meta.depth_prior,
+            "scene_units": meta.units,
+            "scene_dir": scene,
+            "downscale_factor": factor,
+            "dataparser_scale": scale,
+            "image_stems": stems,
+        }
+        return DataparserOutputs(
+            image_filenames=[images_on_disk[s] for s in stems],
+            cameras=cameras,
+            scene_box=SceneBox(aabb=torch.tensor([[-aabb_half] * 3, [aabb_half] * 3], dtype=torch.float32)),
+            metadata=metadata,
+            dataparser_transform=transform,
+            dataparser_scale=scale,
+        )
+
+    def _points_metadata(self, model: ColmapModel, transform: torch.Tensor, scale: float) -> Dict[str, torch.Tensor]:
+        xyz = torch.from_numpy(model.points_xyz).float()
+        xyz_normalised = (xyz @ transform[:3, :3].T + transform[:3, 3]) * scale
+        return {
+            "points3D_xyz": xyz_normalised,
+            "points3D_rgb": torch.from_numpy(model.points_rgb),
+            "points3D_ids": torch.from_numpy(model.point_ids),
+            "points3D_error": torch.from_numpy(model.points_error).float(),
+        }
+
+    def _find_map_files(self, scene: Path, stems: List[str]) -> Dict[str, Optional[List[Path]]]:
+        wanted = {
+            "semantics": self.config.load_semantics,
+            "mono_depth": self.config.load_depth_priors,
+            "mono_normal": self.config.load_normal_priors,
+        }
+        found: Dict[str, Optional[List[Path]]] = {}
+        for key, folder_name in MAP_FOLDERS.items():
+            folder = scene / folder_name
+            if not wanted[key]:
+                found[f"{key}_filenames"] = None
+                continue
+            if not folder.is_dir():
+                contract.warn_missing_folder(folder)
+                found[f"{key}_filenames"] = None
+                continue
+            files = contract.list_map_files(folder)
+            missing = [s for s in stems if s not in files]
+            if missing:
+                raise contract.SceneDataError(
+                    f"{folder}: incomplete, no file for {len(missing)} image(s), e.g. '{missing[0]}'"
+                )
+            found[f"{key}_filenames"] = [files[s] for s in stems]
+        return found
+
+
+def _opencv_w2c_to_opengl_c2w(w2c: np.ndarray) -> np.ndarray:
+    c2w = np.linalg.inv(w2c)
+    c2w[0:3, 1:3] *= -1  # OpenCV (y down, z forward) -> OpenGL (y up, z backward) camera axes
+    return c2w
+
+
+def _observations(model: ColmapModel, views, indices: np.ndarray, factor: int) -> Dict[str, torch.Tensor]:
+    """SfM track observations of the chosen views: which point is seen where, in the split's image indices.
+
+    Pixel coordinates are scaled by 1/factor so they index the downscaled maps.
+    """
+    id_to_index = {int(pid): i for i, pid in enumerate(model.point_ids)}
+    point_index, image_index, xy = [], [], []
+    for local_index, view_index in enumerate(indices):
+        view = views[view_index]
+        valid = view.keypoint_point_ids >= 0
+        pids = view.keypoint_point_ids[valid]
+        known = np.array([int(p) in id_to_index for p in pids], dtype=bool)
+        point_index.append(np.array([id_to_index[int(p)] for p in pids[known]], dtype=np.int64))
+        image_index.append(np.full(int(known.sum()), local_index, dtype=np.int64))
+        xy.append(view.keypoints_xy[valid][known] / factor)
+    cat = lambda parts, shape: np.concatenate(parts) if parts else np.zeros(shape)
+    return {
+        "point_index": torch.from_numpy(cat(point_index, (0,)).astype(np.int64)),
+        "image_index": torch.from_numpy(cat(image_index, (0,)).astype(np.int64)),
+        "xy": torch.from_numpy(cat(xy, (0, 2)).astype(np.float32)),
+    }
+
+
+def normalised_to_original(points: torch.Tensor, transform: torch.Tensor, scale: float) -> torch.Tensor:
+    """[N,3] points in nerfstudio's normalised frame -> the original `sparse/0` frame."""
+    rotation, translation = transform[:3, :3], transform[:3, 3]
+    return (points / scale - translation) @ rotation
+
+
+def original_to_normalised(points: torch.Tensor, transform: torch.Tensor, scale: float) -> torch.Tensor:
+    """[N,3] points in the original frame -> nerfstudio's normalised frame."""
+    return (points @ transform[:3, :3].T + transform[:3, 3]) * scale
+
+
+def metric_length_to_normalised(length_m: float, scale: float) -> float:
+    """A length in scene units (metres) expressed in the normalised frame."""
+    if not math.isfinite(length_m) or length_m <= 0:
+        raise ValueError(f"length must be positive, got {length_m}")
+    return length_m * scale

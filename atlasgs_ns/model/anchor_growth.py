@@ -1,0 +1,130 @@
+"""Anchor growing and pruning (the Scaffold-GS multi-level scheme, paper appendix thresholds).
+
+Statistics are accumulated per surfel slot (anchor * K + k) and per anchor between refinements:
+- the screen-space positional gradient norm of each rendered surfel (densification signal);
+- the largest decoded opacity of each anchor's K surfels while it was in view (pruning signal).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, Tuple
+
+import torch
+from jaxtyping import Float, Int
+from torch import Tensor, nn
+
+from atlasgs_ns.model.anchor_field import new_anchor_rows
+from atlasgs_ns.model.optimizer_ops import append_rows, keep_rows
+from atlasgs_ns.model.voxel_grid import occupied_mask, voxel_keys
+
+
+@dataclass
+class GrowthConfig:
+    start_step: int = 1500
+    stop_step: int = 20000
+    interval: int = 100
+    grad_threshold: float = 2e-4
+    """Threshold on the mean screen-space gradient norm (in NDC-like units: pixels / (0.5 * image size))."""
+    min_opacity: float = 0.005
+    levels: int = 3
+    level_size_factor: int = 4
+    """Level i grows anchors on a grid of voxel * factor^(levels-1-i), with threshold * 2^i."""
+    min_visible_fraction: float = 0.5
+    """A slot or anchor is judged only if it was in view in at least this fraction of the interval's steps."""
+    max_anchors: int = 2_000_000
+
+
+class AnchorStatistics:
+    def __init__(self, num_anchors: int, k: int, device):
+        self.k = k
+        self.reset(num_anchors, device)
+
+    def reset(self, num_anchors: int, device) -> None:
+        self.grad_sum = torch.zeros(num_anchors * self.k, device=device)
+        self.slot_count = torch.zeros(num_anchors * self.k, device=device)
+        self.anchor_count = torch.zeros(num_anchors, device=device)
+        self.max_opacity = torch.full((num_anchors,), -1.0, device=device)
+        self.steps = 0
+
+    @torch.no_grad()
+    def accumulate(self, slot_index: Int[Tensor, "N"], grad_norm: Float[Tensor, "N"], visible: Tensor,
+                   anchor_ids_in_view: Int[Tensor, "V"], anchor_max_opacity: Float[Tensor, "V"]) -> None:
+        """One training step's statistics. `visible` [N] marks surfels that reached the image."""
+        slots = slot_index[visible]
+        self.grad_sum.index_add_(0, slots, grad_norm[visible])
+        self.slot_count.index_add_(0, slots, torch.ones_like(grad_norm[visible]))
+        self.anchor_count.index_add_(0, anchor_ids_in_view, torch.ones_like(anchor_max_opacity))
+        current = self.max_opacity[anchor_ids_in_view]
+        self.max_opacity[anchor_ids_in_view] = torch.maximum(current, anchor_max_opacity)
+        self.steps += 1
+
+
+@torch.no_grad()
+def grow_candidates(params: nn.ParameterDict, stats: AnchorStatistics, surfel_positions: Float[Tensor, "AK 3"],
+                    voxel_size: float, config: GrowthConfig) -> Tuple[Tensor, Tensor]:
+    """New anchor positions [B,3] and the index of the anchor each grows from [B]."""
+    min_count = max(1.0, config.min_visible_fraction * stats.steps)
+    mean_grad = stats.grad_sum / stats.slot_count.clamp_min(1.0)
+    eligible = stats.slot_count >= min_count
+    existing = params["anchors"].data
+    new_positions, parents = [], []
+    for level in range(config.levels):
+        size = voxel_size * config.level_size_factor ** (config.levels - 1 - level)
+        threshold = config.grad_threshold * 2**level
+        chosen = torch.nonzero(eligible & (mean_grad >= threshold)).squeeze(-1)
+        if chosen.numel() == 0:
+            continue
+        positions = surfel_positions[chosen]
+        keys, first = _unique_first(voxel_keys(positions, size))
+        centres = (keys.float() + 0.5) * size
+        taken = occupied_mask(centres, torch.cat([existing] + new_positions, 0), size)
+        new_positions.append(centres[~taken])
+        parents.append((chosen[first] // stats.k)[~taken])
+    if not new_positions:
+        empty = existing.new_zeros((0, 3))
+        return empty, torch.zeros(0, dtype=torch.long, device=existing.device)
+    return torch.cat(new_positions, 0), torch.cat(parents, 0)
+
+
+def _unique_first(keys: Tensor) -> Tuple[Tensor, Tensor]:
+    """Unique rows of `keys` and the index of the first occurrence of each."""
+    unique, inverse = torch.unique(keys, dim=0, return_inverse=True)
+    order = torch.arange(inverse.numel(), device=keys.device)
+    first = torch.full((unique.shape[0],), inverse.numel(), dtype=torch.long, device=keys.device)
+    first.scatter_reduce_(0, inverse, order, reduce="amin")
+    return unique, first
+
+
+@torch.no_grad()
+def prune_mask(stats: AnchorStatistics, config: GrowthConfig) -> Tensor:
+    """[A] True for anchors to remove: seen often enough and all K opacities below the threshold."""
+    judged = stats.anchor_count >= max(1.0, config.min_visible_fraction * stats.steps)
+    return judged & (stats.max_opacity < config.min_opacity)
+
+
+@torch.no_grad()
+def refine_anchors(params: nn.ParameterDict, optimizers: Dict[str, torch.optim.Optimizer], stats: AnchorStatistics,
+                   surfel_positions: Float[Tensor, "AK 3"], voxel_size: float, config: GrowthConfig,
+                   grow: bool) -> Dict[str, int]:
+    """Grows (if `grow`) then prunes anchors in place; returns counts. Statistics are reset."""
+    grown = 0
+    if grow:
+        positions, parents = grow_candidates(params, stats, surfel_positions, voxel_size, config)
+        room = max(0, config.max_anchors - params["anchors"].shape[0])
+        positions, parents = positions[:room], parents[:room]
+        if positions.shape[0] > 0:
+            rows = new_anchor_rows(positions, params, voxel_size)
+            rows["geometry_features"] = params["geometry_features"].data[parents].clone()
+            rows["semantic_features"] = params["semantic_features"].data[parents].clone()
+            append_rows(params, optimizers, rows)
+            grown = positions.shape[0]
+    remove = prune_mask(stats, config)
+    remove = torch.cat([remove, remove.new_zeros(grown)])  # new anchors are never pruned at birth
+    if remove.all():
+        remove[:] = False  # never delete the whole scene
+    pruned = int(remove.sum())
+    if pruned:
+        keep_rows(params, optimizers, ~remove)
+    stats.reset(params["anchors"].shape[0], params["anchors"].device)
+    return {"grown": grown, "pruned": pruned, "anchors": int(params["anchors"].shape[0])}

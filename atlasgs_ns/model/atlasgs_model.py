@@ -1,0 +1,267 @@
+"""The AtlasGS nerfstudio model: implicit-structured 2D Gaussian surfels (paper §3.2, §3.4)."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from typing import Dict, List, Literal, Optional, Tuple, Type
+
+import torch
+import torch.nn.functional as F
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
+from nerfstudio.engine.optimizers import Optimizers
+from nerfstudio.models.base_model import Model, ModelConfig
+from pytorch_msssim import SSIM
+from torch import Tensor, nn
+
+from atlasgs_ns.model import losses
+from atlasgs_ns.model.anchor_field import decode_surfels, frustum_anchor_mask, init_anchor_params
+from atlasgs_ns.model.anchor_growth import AnchorStatistics, GrowthConfig, refine_anchors
+from atlasgs_ns.model.cameras import to_surfel_camera
+from atlasgs_ns.model.decoders import SurfelDecoders
+from atlasgs_ns.model.image_metrics import ImageMetrics
+from atlasgs_ns.model.optimizer_ops import sync_optimizer_params
+from atlasgs_ns.model.visualise import semantic_colormap
+from atlasgs_ns.model.voxel_grid import unique_voxel_centres
+from atlasgs_ns.render import rasterize_surfels
+
+
+@dataclass
+class LossWeights:
+    """Weights and start steps of the training objective (paper eq. 6)."""
+
+    ssim_lambda: float = 0.2
+    depth: float = 0.25
+    depth_start: int = 0
+    normal: float = 0.1
+    normal_start: int = 0
+    semantic: float = 1.0
+    distortion: float = 0.01
+    """gsplat/our rasterizer's distortion is L1 in depth of the normalised frame, not the NDC-squared form
+    the paper's weight of 100 was set for; 2DGS's gsplat port uses 1e-2 for this form."""
+    distortion_start: int = 3000
+    normal_consistency: float = 0.05
+    normal_consistency_start: int = 7000
+
+
+@dataclass
+class AtlasGSModelConfig(ModelConfig):
+    _target: Type = field(default_factory=lambda: AtlasGSModel)
+    enable_collider: bool = False
+    voxel_size_m: float = 0.01
+    """Anchor voxel size in scene units (metres for indoor data), converted into nerfstudio's frame."""
+    offsets_per_anchor: int = 10
+    feature_dim: int = 32
+    semantic_dim: int = 32
+    mlp_width: int = 32
+    growth: GrowthConfig = field(default_factory=GrowthConfig)
+    losses: LossWeights = field(default_factory=LossWeights)
+    rasterizer_backend: Literal["auto", "gsplat", "torch"] = "auto"
+    """'auto' follows the device: gsplat on CUDA, the bundled pure-torch rasterizer elsewhere."""
+    near_plane: float = 0.01
+    background_color: Literal["black", "white", "random"] = "random"
+    frustum_margin: float = 0.15
+    """Decode only anchors projecting inside the image grown by this fraction per side."""
+    seed: int = 0
+    scene_kind: Literal["indoor", "urban"] = "indoor"
+    """'urban' has a ground plane and no ceiling (used by the Atlanta-world structure terms)."""
+
+
+BACKGROUNDS = {"black": (0.0, 0.0, 0.0), "white": (1.0, 1.0, 1.0)}
+
+
+class AtlasGSModel(Model):
+    config: AtlasGSModelConfig
+
+    def __init__(self, *args, seed_points: Optional[Tuple[Tensor, Tensor]] = None, **kwargs):
+        self.seed_points = seed_points
+        super().__init__(*args, **kwargs)
+
+    # ----------------------------------------------------------------------------------------- setup
+    def populate_modules(self) -> None:
+        metadata = self.kwargs.get("metadata", {}) or {}
+        scale = float(metadata.get("dataparser_scale", 1.0))
+        self.voxel_size = self.config.voxel_size_m * scale
+        if self.seed_points is None or self.seed_points[0].shape[0] == 0:
+            raise ValueError("atlasgs needs SfM points to build its anchor grid; the scene's points3D is empty")
+        anchors = unique_voxel_centres(self.seed_points[0].float(), self.voxel_size)
+        self.anchor_params = init_anchor_params(
+            anchors, self.voxel_size, self.config.feature_dim, self.config.semantic_dim,
+            self.config.offsets_per_anchor, seed=self.config.seed,
+        )
+        torch.manual_seed(self.config.seed)
+        self.decoders = SurfelDecoders(
+            self.config.feature_dim, self.config.semantic_dim, self.config.offsets_per_anchor, self.config.mlp_width
+        )
+        self.depth_prior_kind = str(metadata.get("depth_prior_kind", "depth"))
+        self.ssim = SSIM(data_range=1.0, size_average=True, channel=3)
+        self.image_metrics = ImageMetrics()
+        self.stats = AnchorStatistics(anchors.shape[0], self.config.offsets_per_anchor, "cpu")
+        self.step = 0
+        self.optimizers: Dict[str, torch.optim.Optimizer] = {}
+        self._last_pass = None
+        self.background_override: Optional[Tensor] = None
+
+    @property
+    def num_anchors(self) -> int:
+        return int(self.anchor_params["anchors"].shape[0])
+
+    def load_state_dict(self, state_dict, **kwargs):  # type: ignore[override]
+        """Resizes the anchor parameters to the checkpoint's anchor count before loading."""
+        count = state_dict["anchor_params.anchors"].shape[0]
+        for name, param in self.anchor_params.items():
+            self.anchor_params[name] = nn.Parameter(
+                param.data.new_zeros((count,) + tuple(param.shape[1:])), requires_grad=param.requires_grad
+            )
+        self.stats.reset(count, self.anchor_params["anchors"].device)
+        return super().load_state_dict(state_dict, **kwargs)
+
+    def get_param_groups(self) -> Dict[str, List[nn.Parameter]]:
+        groups = {name: [p] for name, p in self.anchor_params.items() if name != "anchors"}
+        groups["opacity_mlp"] = list(self.decoders.opacity.parameters())
+        groups["covariance_mlp"] = list(self.decoders.covariance.parameters())
+        groups["color_mlp"] = list(self.decoders.color.parameters())
+        groups["semantic_mlp"] = list(self.decoders.semantics.parameters())
+        return groups
+
+    def get_training_callbacks(self, attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
+        return [
+            TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], self._before_step,
+                             args=[attributes.optimizers]),
+            TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self._after_step),
+        ]
+
+    def _before_step(self, optimizers: Optimizers, step: int) -> None:
+        self.step = step
+        self.optimizers = optimizers.optimizers
+        # After a resume the optimizers were built before load_state_dict resized the parameters.
+        sync_optimizer_params(self.anchor_params, self.optimizers)
+
+    # ------------------------------------------------------------------------------------- rendering
+    def _background(self, device) -> Tensor:
+        if self.background_override is not None:
+            return self.background_override.to(device)
+        if self.config.background_color == "random":
+            return torch.rand(3, device=device) if self.training else torch.zeros(3, device=device)
+        return torch.tensor(BACKGROUNDS[self.config.background_color], device=device)
+
+    def set_background(self, background_color: Tensor) -> None:
+        self.background_override = background_color
+
+    def get_outputs(self, camera: Cameras) -> Dict[str, Tensor]:  # type: ignore[override]
+        if not isinstance(camera, Cameras):
+            raise TypeError("AtlasGSModel renders nerfstudio Cameras, not ray bundles")
+        cam = to_surfel_camera(camera.to(self.device))
+        selected = frustum_anchor_mask(self.anchor_params["anchors"], cam.viewmat, cam.K, cam.width, cam.height,
+                                       self.config.near_plane, self.config.frustum_margin)
+        centre = camera.camera_to_worlds.reshape(3, 4)[:, 3].to(self.device)
+        surfels = decode_surfels(self.anchor_params, self.decoders, centre, selected)
+        background = self._background(self.device)
+        semantic_probs = torch.softmax(surfels.semantic_logits, dim=-1)
+        out = rasterize_surfels(
+            surfels.means, surfels.quats, surfels.scales, surfels.opacities, surfels.colors, cam,
+            near=self.config.near_plane, background=background, backend=self.config.rasterizer_backend,
+            detached_features=semantic_probs,
+        )
+        if self.training:
+            self._last_pass = (surfels, out, selected)
+        alpha = out.alpha
+        semantics = out.detached_features
+        normals_unit = F.normalize(out.normals, dim=-1)
+        return {
+            "rgb": out.features.clamp(0.0, 1.0),
+            "depth": out.depth,
+            "depth_median": out.depth_median,
+            "accumulation": alpha,
+            "normals": out.normals,
+            "depth_normals": out.normals_from_depth,
+            "normals_rgb": normals_unit * 0.5 + 0.5,
+            "distortion": out.distortion,
+            "semantics_probs": semantics,
+            "semantics_colormap": semantic_colormap(semantics, alpha),
+            "background": background,
+        }
+
+    @torch.no_grad()
+    def get_outputs_for_camera(self, camera: Cameras, obb_box=None) -> Dict[str, Tensor]:  # type: ignore[override]
+        """Renders a whole camera at once (viewer, ns-render, ns-eval)."""
+        return self.get_outputs(camera.to(self.device))
+
+    # ------------------------------------------------------------------------------- anchor refining
+    @torch.no_grad()
+    def _after_step(self, step: int) -> None:
+        if self._last_pass is None:
+            return
+        surfels, out, selected = self._last_pass
+        self._last_pass = None
+        growth = self.config.growth
+        if step >= growth.stop_step and step > growth.start_step:
+            return
+        device = self.anchor_params["anchors"].device
+        if self.stats.grad_sum.device != device or self.stats.anchor_count.numel() != self.num_anchors:
+            self.stats.reset(self.num_anchors, device)
+        grad = out.means2d.grad
+        if grad is not None:
+            scale = grad.new_tensor([out.alpha.shape[1] / 2.0, out.alpha.shape[0] / 2.0])
+            grad_norm = (grad * scale).norm(dim=-1)  # NDC units, as the 2e-4 threshold of Scaffold-GS expects
+            anchor_ids = torch.nonzero(selected).squeeze(-1)
+            max_opacity = torch.full((self.num_anchors,), -1.0, device=device)
+            max_opacity.scatter_reduce_(0, surfels.anchor_index, surfels.opacities.detach(), reduce="amax")
+            self.stats.accumulate(surfels.slot_index, grad_norm, out.visible, anchor_ids, max_opacity[anchor_ids])
+        if step >= growth.start_step and step % growth.interval == 0 and self.stats.steps > 0:
+            params = self.anchor_params
+            scaling = torch.exp(params["scaling"][:, :3])
+            positions = (params["anchors"][:, None, :] + params["offsets"] * scaling[:, None, :]).reshape(-1, 3)
+            self.last_refine = refine_anchors(params, self.optimizers, self.stats, positions, self.voxel_size,
+                                              growth, grow=step < growth.stop_step)
+
+    # ---------------------------------------------------------------------------------------- losses
+    def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
+        gt = batch["image"][..., :3].to(outputs["rgb"])
+        return {
+            "psnr": -10.0 * torch.log10(F.mse_loss(outputs["rgb"].detach(), gt).clamp_min(1e-10)),
+            "num_anchors": torch.tensor(float(self.num_anchors)),
+        }
+
+    def _gt_rgb(self, batch, background: Tensor) -> Tensor:
+        image = batch["image"].to(self.device)
+        if image.shape[-1] == 4:  # composite RGBA onto the same background the render used
+            return image[..., :3] * image[..., 3:] + background * (1.0 - image[..., 3:])
+        return image
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
+        w = self.config.losses
+        gt = self._gt_rgb(batch, outputs["background"])
+        loss = {"rgb_loss": losses.photometric_loss(outputs["rgb"], gt, self.ssim, w.ssim_lambda)}
+        render_valid = outputs["accumulation"].detach() > 0.5
+        if "mono_depth" in batch and w.depth > 0 and self.step >= w.depth_start:
+            loss["depth_loss"] = w.depth * losses.mono_depth_loss(
+                outputs["depth"], batch["mono_depth"], batch["mono_depth_valid"], render_valid, self.depth_prior_kind
+            )
+        if "mono_normal" in batch and w.normal > 0 and self.step >= w.normal_start:
+            loss["normal_loss"] = w.normal * losses.normal_prior_loss(
+                outputs["normals"], outputs["depth_normals"], batch["mono_normal"], batch["mono_normal_valid"],
+                render_valid,
+            )
+        if "semantics" in batch and w.semantic > 0:
+            loss["semantic_loss"] = w.semantic * losses.semantic_loss(
+                outputs["semantics_probs"], labels=batch["semantics"], soft_labels=batch.get("semantics_probs")
+            )
+        if w.distortion > 0 and self.step >= w.distortion_start:
+            loss["distortion_loss"] = w.distortion * outputs["distortion"].mean()
+        if w.normal_consistency > 0 and self.step >= w.normal_consistency_start:
+            loss["normal_consistency_loss"] = w.normal_consistency * losses.normal_consistency_loss(
+                outputs["normals"], outputs["depth_normals"], outputs["accumulation"]
+            )
+        return loss
+
+    def get_image_metrics_and_images(self, outputs, batch) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
+        gt = self._gt_rgb(batch, outputs["background"]).to(outputs["rgb"])
+        metrics = self.image_metrics(gt, outputs["rgb"])
+        images = {
+            "img": torch.cat([gt, outputs["rgb"]], dim=1),
+            "normals": outputs["normals_rgb"],
+            "semantics": outputs["semantics_colormap"],
+        }
+        return metrics, images
