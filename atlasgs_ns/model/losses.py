@@ -93,10 +93,12 @@ def semantic_loss(
 ) -> Tensor:
     """Cross-entropy between rendered class probabilities and pseudo-labels (paper eq. 4).
 
-    Rendered probabilities are renormalised per pixel (they sum to alpha before that).
+    Rendered probabilities are renormalised per pixel (they sum to alpha before that); a small
+    uniform floor keeps empty pixels at log(C) instead of log(0).
     """
-    probs = rendered_probs / rendered_probs.sum(-1, keepdim=True).clamp_min(1e-8)
-    log_p = torch.log(probs.clamp_min(1e-8))
+    eps = 1e-4
+    probs = (rendered_probs + eps) / (rendered_probs.sum(-1, keepdim=True) + eps * rendered_probs.shape[-1])
+    log_p = torch.log(probs)
     if soft_labels is not None:
         valid = soft_labels.sum(-1) > 0
         if valid.sum() == 0:

@@ -1,0 +1,104 @@
+"""Train any nerfstudio method in-process and measure it: wall time, time per 1k steps, peak GPU memory,
+final Gaussian/anchor count and test-view PSNR/SSIM computed identically for every method.
+
+    python -m atlasgs_ns.bench.train_and_measure --out RESULT.json -- splatfacto --data SCENE ... atlasgs-data
+
+Everything after `--` is an ordinary `ns-train` command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List
+
+import torch
+
+
+def _count_primitives(model) -> Dict[str, int]:
+    if hasattr(model, "num_anchors"):
+        return {"anchors": int(model.num_anchors), "surfels_max": int(model.num_anchors * model.config.offsets_per_anchor)}
+    if hasattr(model, "num_points"):
+        return {"gaussians": int(model.num_points)}
+    return {}
+
+
+@torch.no_grad()
+def evaluate_test_views(pipeline) -> Dict[str, float]:
+    from atlasgs_ns.model.image_metrics import ImageMetrics
+
+    metrics = ImageMetrics()
+    metrics._lpips_unavailable = True  # LPIPS weights cannot be fetched on the benchmark machines
+    pipeline.eval()
+    dataset = pipeline.datamanager.eval_dataset
+    values: Dict[str, List[float]] = {}
+    for index in range(len(dataset)):
+        camera = dataset.cameras[index : index + 1].to(pipeline.device)
+        gt = dataset.get_image_float32(index).to(pipeline.device)[..., :3]
+        if hasattr(pipeline.model, "set_background"):
+            pipeline.model.set_background(torch.zeros(3, device=pipeline.device))
+        outputs = pipeline.model.get_outputs_for_camera(camera)
+        for key, value in metrics(gt, outputs["rgb"].clamp(0, 1)).items():
+            values.setdefault(key, []).append(value)
+    return {f"test_{k}": float(sum(v) / len(v)) for k, v in values.items()}
+
+
+def main(argv: List[str] | None = None) -> Dict:
+    argv = sys.argv[1:] if argv is None else argv
+    if "--" not in argv:
+        raise SystemExit("usage: python -m atlasgs_ns.bench.train_and_measure --out RESULT.json -- NS-TRAIN-ARGS")
+    split = argv.index("--")
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv[:split])
+
+    from atlasgs_ns.bench.offline import make_lpips_lazy
+
+    make_lpips_lazy()
+    import tyro
+    from nerfstudio.configs.method_configs import AnnotatedBaseConfigUnion
+    from nerfstudio.scripts.train import _set_random_seed
+
+    config = tyro.cli(AnnotatedBaseConfigUnion, args=argv[split + 1 :])
+    if config.data:
+        config.pipeline.datamanager.data = config.data
+    config.set_timestamp()
+    config.save_config()
+    _set_random_seed(config.machine.seed)
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    cuda = torch.cuda.is_available()
+    if cuda:
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+    start = time.perf_counter()
+    trainer.train()
+    if cuda:
+        torch.cuda.synchronize()
+    seconds = time.perf_counter() - start
+    steps = int(config.max_num_iterations)
+    result = {
+        "method": config.method_name,
+        "steps": steps,
+        "train_seconds": round(seconds, 2),
+        "seconds_per_1k_steps": round(1000.0 * seconds / max(steps, 1), 2),
+        "peak_gpu_memory_gib": round(torch.cuda.max_memory_allocated() / 2**30, 3) if cuda else None,
+        "device": torch.cuda.get_device_name() if cuda else "cpu",
+        "output_dir": str(config.get_base_dir()),
+        **_count_primitives(trainer.pipeline.model),
+        **evaluate_test_views(trainer.pipeline),
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, args.out)
+    print(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main()

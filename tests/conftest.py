@@ -1,0 +1,33 @@
+"""Shared test setup: the repo root and tests/ on sys.path, and tiny contract scenes."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+TESTS_DIR = Path(__file__).resolve().parent
+REPO_ROOT = TESTS_DIR.parent
+for path in (str(REPO_ROOT), str(TESTS_DIR)):
+    if path not in sys.path:
+        sys.path.insert(0, path)
+
+from scene_factory import write_tiny_scene  # noqa: E402
+
+
+@pytest.fixture
+def tiny_scene(tmp_path: Path) -> Path:
+    """A valid 4-image contract scene (24x32, PNG semantics, npy depth and normal priors, sparse/0 .bin)."""
+    return write_tiny_scene(tmp_path / "scene")
+
+
+@pytest.fixture
+def make_tiny_scene(tmp_path: Path):
+    """write_tiny_scene(**kwargs) into a fresh folder under tmp_path (call it several times if needed)."""
+    counter = iter(range(1_000_000))
+
+    def make(**kwargs) -> Path:
+        return write_tiny_scene(tmp_path / f"scene_{next(counter)}", **kwargs)
+
+    return make
