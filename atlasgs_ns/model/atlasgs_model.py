@@ -102,6 +102,7 @@ class AtlasGSModel(Model):
         self.optimizers: Dict[str, torch.optim.Optimizer] = {}
         self._last_pass = None
         self.background_override: Optional[Tensor] = None
+        self.refine_totals = {"grown": 0, "pruned": 0, "refinements": 0}
 
     @property
     def num_anchors(self) -> int:
@@ -213,8 +214,11 @@ class AtlasGSModel(Model):
             params = self.anchor_params
             scaling = torch.exp(params["scaling"][:, :3])
             positions = (params["anchors"][:, None, :] + params["offsets"] * scaling[:, None, :]).reshape(-1, 3)
-            self.last_refine = refine_anchors(params, self.optimizers, self.stats, positions, self.voxel_size,
-                                              growth, grow=step < growth.stop_step)
+            result = refine_anchors(params, self.optimizers, self.stats, positions, self.voxel_size,
+                                    growth, grow=step < growth.stop_step)
+            self.refine_totals["grown"] += result["grown"]
+            self.refine_totals["pruned"] += result["pruned"]
+            self.refine_totals["refinements"] += 1
 
     # ---------------------------------------------------------------------------------------- losses
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
