@@ -1,0 +1,91 @@
+"""Camera intrinsics and trajectories (canonical frame, z up, OpenCV camera axes)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .layout import SceneGeometry, signed_distance_inside
+
+
+def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
+    """[3, 3] pinhole K with square pixels and the principal point at the image centre
+    (COLMAP convention: pixel (0, 0) covers [0, 1] x [0, 1])."""
+    f = 0.5 * width / np.tan(np.radians(hfov_deg) / 2)
+    return np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, roll_rad: float = 0.0) -> np.ndarray:
+    """[4, 4] camera-to-canonical pose with OpenCV axes (x right, y down, z forward), z up world."""
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    c, s = np.cos(roll_rad), np.sin(roll_rad)
+    right, down = c * right + s * down, -s * right + c * down
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, eye
+    return pose
+
+
+def _perimeter_point(polygon: np.ndarray, s: float) -> np.ndarray:
+    """Point [2] at fraction s (mod 1) of the polygon's perimeter."""
+    edges = np.roll(polygon, -1, 0) - polygon
+    lengths = np.linalg.norm(edges, axis=1)
+    t = (s % 1.0) * lengths.sum()
+    k = int(np.searchsorted(np.cumsum(lengths), t, side="right"))
+    k = min(k, len(polygon) - 1)
+    return polygon[k] + edges[k] * (t - (np.cumsum(lengths)[k] - lengths[k])) / lengths[k]
+
+
+def _inside_obstacle(point: np.ndarray, geometry: SceneGeometry, margin: float) -> bool:
+    return any(signed_distance_inside(point[None], foot)[0] > -margin for foot in geometry.obstacles)
+
+
+def indoor_trajectory(geometry: SceneGeometry, num_views: int, rng: np.random.Generator) -> np.ndarray:
+    """[N, 4, 4] camera-to-canonical poses inside the room at 1.2-1.8 m.
+
+    View i looks at the wall point at perimeter fraction i/N (corners included as i sweeps) from
+    the far side of an inner loop, so consecutive views overlap and every wall is seen many times;
+    target heights vary for pitch variation (floor and ceiling both come into view).
+    """
+    polygon = geometry.floor_polygon
+    centroid = polygon.mean(0)
+    poses = []
+    for i in range(num_views):
+        s_target = (i + rng.uniform(-0.3, 0.3)) / num_views
+        for _attempt in range(100):
+            s_eye = s_target + 0.5 + rng.uniform(-0.12, 0.12)
+            shrink = rng.uniform(0.25, 0.55)
+            eye2 = centroid + shrink * (_perimeter_point(polygon, s_eye) - centroid)
+            if signed_distance_inside(eye2[None], polygon)[0] > 0.8 and not _inside_obstacle(eye2, geometry, 0.5):
+                break
+        else:
+            raise RuntimeError("could not place a camera inside the room away from the walls and furniture")
+        target2 = _perimeter_point(polygon, s_target)
+        if i % 4 == 3:  # every fourth view looks up at the wall-ceiling junction, so the ceiling is seen well
+            eye = np.array([*eye2, rng.uniform(1.2, 1.4)])
+            target = np.array([*target2, geometry.ceiling_height + rng.uniform(-0.2, 0.6)])
+        else:
+            eye = np.array([*eye2, rng.uniform(1.2, 1.8)])
+            target = np.array([*target2, rng.uniform(0.2, 2.2)])
+        poses.append(look_at(eye, target, np.radians(rng.uniform(-3, 3))))
+    return np.stack(poses)
+
+
+def urban_trajectory(geometry: SceneGeometry, num_views: int, rng: np.random.Generator) -> np.ndarray:
+    """[N, 4, 4] camera-to-canonical poses in the plaza between the buildings, 1.5-4 m high,
+    looking across the plaza at the facades (consecutive views sweep around the ring)."""
+    poses = []
+    for i in range(num_views):
+        theta = 2 * np.pi * (i + rng.uniform(-0.3, 0.3)) / num_views
+        for _attempt in range(100):
+            phi = theta + np.pi + rng.uniform(-0.5, 0.5)
+            eye2 = rng.uniform(1.5, 4.5) * np.array([np.cos(phi), np.sin(phi)])
+            if not _inside_obstacle(eye2, geometry, 0.6):
+                break
+        else:
+            raise RuntimeError("could not place a street-level camera away from the objects")
+        eye = np.array([*eye2, rng.uniform(1.5, 4.0)])
+        target = np.array([*(rng.uniform(10.0, 13.0) * np.array([np.cos(theta), np.sin(theta)])), rng.uniform(2.0, 6.0)])
+        poses.append(look_at(eye, target, np.radians(rng.uniform(-3, 3))))
+    return np.stack(poses)

@@ -1,0 +1,81 @@
+"""File writers for the scene contract (full and compact copies)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from .layout import CLASS_COLORS, SceneGeometry
+from .world import WorldTransform
+
+
+def write_png_rgb(path: Path, rgb: np.ndarray) -> None:
+    """rgb uint8 [H, W, 3]."""
+    if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1])):
+        raise OSError(f"could not write {path}")
+
+
+def write_jpg_rgb(path: Path, rgb: np.ndarray, quality: int = 95) -> None:
+    if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality]):
+        raise OSError(f"could not write {path}")
+
+
+def write_png_gray(path: Path, image: np.ndarray) -> None:
+    """image uint8 [H, W]."""
+    if not cv2.imwrite(str(path), image):
+        raise OSError(f"could not write {path}")
+
+
+def encode_normals_png(normals: np.ndarray) -> np.ndarray:
+    """Unit normals [H, W, 3] (all-zero = invalid) -> uint8 RGB [H, W, 3] with n = 2 * rgb / 255 - 1;
+    invalid pixels are written as (0, 0, 0)."""
+    rgb = np.round((np.clip(normals, -1, 1) + 1.0) * 127.5).astype(np.uint8)
+    rgb[np.all(normals == 0, axis=-1)] = 0
+    return rgb
+
+
+def write_json(path: Path, data: dict) -> None:
+    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+
+def write_gt_mesh(gt_dir: Path, geometry: SceneGeometry, world: WorldTransform) -> None:
+    """gt/mesh.ply (world frame, vertex colours by class) and gt/face_labels.npy uint8 [F]."""
+    mesh = o3d.geometry.TriangleMesh()
+    mesh.vertices = o3d.utility.Vector3dVector(world.apply(geometry.vertices))
+    mesh.triangles = o3d.utility.Vector3iVector(geometry.triangles.astype(np.int32))
+    vertex_labels = np.zeros(len(geometry.vertices), np.int64)
+    vertex_labels[geometry.triangles.ravel()] = np.repeat(geometry.face_labels, 3)  # vertices are not shared across surfaces
+    mesh.vertex_colors = o3d.utility.Vector3dVector(CLASS_COLORS[vertex_labels])
+    if not o3d.io.write_triangle_mesh(str(gt_dir / "mesh.ply"), mesh, write_ascii=False, compressed=False):
+        raise OSError(f"could not write {gt_dir / 'mesh.ply'}")
+    np.save(gt_dir / "face_labels.npy", geometry.face_labels.astype(np.uint8))
+
+
+def planes_record(geometry: SceneGeometry, world: WorldTransform) -> dict:
+    """gt/planes.json content: n_g (up), d_f with d_f + n_g.p = 0 on the floor, d_c with d_c - n_g.p = 0
+    on the ceiling (None outdoors), wall directions (canonical horizontal angles) and their world normals."""
+    up = world.up
+    floor_offset = -float(up @ world.translation)
+    ceiling = None if geometry.ceiling_height is None else float(geometry.ceiling_height + up @ world.translation)
+    normals = []
+    for deg in geometry.wall_directions_deg:
+        a = np.radians(deg)
+        normals.append((world.rotation @ np.array([-np.sin(a), np.cos(a), 0.0])).tolist())
+    return {
+        "gravity": up.tolist(),
+        "floor_offset": floor_offset,
+        "ceiling_offset": ceiling,
+        "wall_directions_deg": list(geometry.wall_directions_deg),
+        "wall_normals": normals,
+        "world_from_canonical": world.matrix.tolist(),
+        "convention": "d_f + n_g.p = 0 on the floor, d_c - n_g.p = 0 on the ceiling, n_g points up; "
+        "wall_directions_deg are horizontal angles in the canonical frame (world_from_canonical maps it to the world)",
+    }
+
+
+def dir_size(path: Path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())

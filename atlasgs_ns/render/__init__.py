@@ -1,0 +1,6 @@
+"""Surfel (2D Gaussian) rasterizer: one interface, gsplat CUDA and pure-torch backends."""
+
+from .interface import rasterize_surfels
+from .types import SurfelCamera, SurfelRenderOutput
+
+__all__ = ["rasterize_surfels", "SurfelCamera", "SurfelRenderOutput"]
