@@ -2,7 +2,8 @@
 
 Statistics are accumulated per surfel slot (anchor * K + k) and per anchor between refinements:
 - the screen-space positional gradient norm of each rendered surfel (densification signal);
-- the largest decoded opacity of each anchor's K surfels while it was in view (pruning signal).
+- the largest decoded opacity of each anchor's K surfels, averaged over the steps it was in view
+  (pruning signal: an anchor goes when all its K surfels stayed below the threshold on average).
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ class AnchorStatistics:
         self.grad_sum = torch.zeros(num_anchors * self.k, device=device)
         self.slot_count = torch.zeros(num_anchors * self.k, device=device)
         self.anchor_count = torch.zeros(num_anchors, device=device)
-        self.max_opacity = torch.full((num_anchors,), -1.0, device=device)
+        self.opacity_sum = torch.zeros(num_anchors, device=device)
         self.steps = 0
 
     @torch.no_grad()
@@ -55,8 +56,7 @@ class AnchorStatistics:
         self.grad_sum.index_add_(0, slots, grad_norm[visible])
         self.slot_count.index_add_(0, slots, torch.ones_like(grad_norm[visible]))
         self.anchor_count.index_add_(0, anchor_ids_in_view, torch.ones_like(anchor_max_opacity))
-        current = self.max_opacity[anchor_ids_in_view]
-        self.max_opacity[anchor_ids_in_view] = torch.maximum(current, anchor_max_opacity)
+        self.opacity_sum.index_add_(0, anchor_ids_in_view, anchor_max_opacity.clamp_min(0.0))
         self.steps += 1
 
 
@@ -100,7 +100,8 @@ def _unique_first(keys: Tensor) -> Tuple[Tensor, Tensor]:
 def prune_mask(stats: AnchorStatistics, config: GrowthConfig) -> Tensor:
     """[A] True for anchors to remove: seen often enough and all K opacities below the threshold."""
     judged = stats.anchor_count >= max(1.0, config.min_visible_fraction * stats.steps)
-    return judged & (stats.max_opacity < config.min_opacity)
+    mean_max_opacity = stats.opacity_sum / stats.anchor_count.clamp_min(1.0)
+    return judged & (mean_max_opacity < config.min_opacity)
 
 
 @torch.no_grad()

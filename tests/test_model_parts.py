@@ -1,0 +1,148 @@
+"""Unit tests of the model's parts: voxel grid, optimizer surgery, anchor growth/pruning, losses, decoding."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from atlasgs_ns.model import losses
+from atlasgs_ns.model.anchor_field import decode_surfels, frustum_anchor_mask, init_anchor_params
+from atlasgs_ns.model.anchor_growth import AnchorStatistics, GrowthConfig, refine_anchors
+from atlasgs_ns.model.decoders import SurfelDecoders
+from atlasgs_ns.model.optimizer_ops import append_rows, keep_rows, sync_optimizer_params
+from atlasgs_ns.model.voxel_grid import occupied_mask, unique_voxel_centres
+
+
+def test_unique_voxel_centres_and_occupancy():
+    points = torch.tensor([[0.01, 0.01, 0.01], [0.04, 0.02, 0.03], [0.12, 0.0, 0.0], [-0.01, 0.0, 0.0]])
+    centres = unique_voxel_centres(points, 0.05)
+    assert centres.shape == (3, 3)
+    assert torch.allclose(centres, torch.tensor([[-0.025, 0.025, 0.025], [0.025, 0.025, 0.025], [0.125, 0.025, 0.025]]))
+    cand = torch.tensor([[0.02, 0.02, 0.02], [0.3, 0.3, 0.3]])
+    assert occupied_mask(cand, centres, 0.05).tolist() == [True, False]
+
+
+def _params_and_optimizers(n=6):
+    params = init_anchor_params(torch.rand(n, 3), 0.05, feature_dim=4, semantic_dim=4, offsets_per_anchor=2)
+    optimizers = {name: torch.optim.Adam([p], lr=0.1) for name, p in params.items() if name != "anchors"}
+    loss = sum((p**2).sum() for name, p in params.items() if name != "anchors")
+    loss.backward()
+    for opt in optimizers.values():
+        opt.step()
+    return params, optimizers
+
+
+def test_keep_and_append_rows_keep_adam_state_consistent():
+    params, optimizers = _params_and_optimizers()
+    before = optimizers["offsets"].state[params["offsets"]]["exp_avg"].clone()
+    keep = torch.tensor([True, False, True, True, False, True])
+    keep_rows(params, optimizers, keep)
+    assert params["offsets"].shape[0] == 4
+    state = optimizers["offsets"].state[params["offsets"]]
+    assert optimizers["offsets"].param_groups[0]["params"][0] is params["offsets"]
+    torch.testing.assert_close(state["exp_avg"], before[keep])
+    rows = {name: torch.ones((2,) + tuple(p.shape[1:])) for name, p in params.items()}
+    append_rows(params, optimizers, rows)
+    state = optimizers["offsets"].state[params["offsets"]]
+    assert params["offsets"].shape[0] == 6 and state["exp_avg"].shape[0] == 6
+    assert torch.all(state["exp_avg"][4:] == 0) and torch.all(params["offsets"][4:] == 1)
+    # the optimizer keeps stepping on the new tensors
+    params["offsets"].grad = torch.ones_like(params["offsets"])
+    optimizers["offsets"].step()
+
+
+def test_sync_optimizer_params_moves_loaded_state_to_new_tensors():
+    params, optimizers = _params_and_optimizers()
+    stale = params["scaling"]
+    saved = optimizers["scaling"].state_dict()
+    params["scaling"] = torch.nn.Parameter(torch.zeros_like(stale))
+    optimizers["scaling"].load_state_dict(saved)  # lands on the stale object, as after a resume
+    sync_optimizer_params(params, optimizers)
+    assert optimizers["scaling"].param_groups[0]["params"][0] is params["scaling"]
+    assert params["scaling"] in optimizers["scaling"].state
+
+
+def test_refine_grows_where_gradients_are_large_and_prunes_faded_anchors():
+    voxel = 0.1
+    anchors = torch.tensor([[0.05, 0.05, 0.05], [1.05, 0.05, 0.05], [2.05, 0.05, 0.05]])
+    params = init_anchor_params(anchors, voxel, 4, 4, offsets_per_anchor=2)
+    optimizers = {name: torch.optim.Adam([p], lr=0.01) for name, p in params.items() if name != "anchors"}
+    config = GrowthConfig(grad_threshold=1e-3, min_opacity=0.005, levels=1, min_visible_fraction=0.5)
+    stats = AnchorStatistics(3, k=2, device="cpu")
+    slots = torch.arange(6)
+    grads = torch.tensor([5e-3, 0.0, 0.0, 0.0, 0.0, 0.0])  # only slot 0 (anchor 0) is pushed
+    for _ in range(4):
+        stats.accumulate(slots, grads, torch.ones(6, dtype=torch.bool), torch.arange(3),
+                         torch.tensor([0.5, 0.5, 0.001]))  # anchor 2 has faded
+    positions = torch.tensor([[0.33, 0.05, 0.05], [0.05, 0.05, 0.05], [1.05, 0.05, 0.05], [1.0, 0, 0],
+                              [2.05, 0.05, 0.05], [2.0, 0, 0]])
+    result = refine_anchors(params, optimizers, stats, positions, voxel, config, grow=True)
+    assert result == {"grown": 1, "pruned": 1, "anchors": 3}
+    new = params["anchors"][-1]
+    torch.testing.assert_close(new, torch.tensor([0.35, 0.05, 0.05]))  # voxel centre of the pushed surfel
+    assert not torch.isclose(params["anchors"][:, 0], torch.tensor(2.05)).any()  # faded anchor removed
+    torch.testing.assert_close(params["geometry_features"][-1], params["geometry_features"][0])  # inherits parent
+    assert stats.steps == 0 and stats.anchor_count.shape[0] == 3
+
+
+def test_refine_never_grows_into_occupied_voxels():
+    voxel = 0.1
+    params = init_anchor_params(torch.tensor([[0.05, 0.05, 0.05]]), voxel, 4, 4, offsets_per_anchor=1)
+    stats = AnchorStatistics(1, k=1, device="cpu")
+    stats.accumulate(torch.tensor([0]), torch.tensor([1.0]), torch.tensor([True]), torch.tensor([0]), torch.tensor([0.5]))
+    result = refine_anchors(params, {}, stats, torch.tensor([[0.06, 0.04, 0.02]]), voxel,
+                            GrowthConfig(grad_threshold=1e-3, levels=1), grow=True)
+    assert result["grown"] == 0 and result["anchors"] == 1
+
+
+def test_depth_loss_is_scale_and_shift_invariant():
+    depth = 1.0 + torch.rand(32, 32, 1)
+    valid = torch.ones(32, 32, 1, dtype=torch.bool)
+    assert losses.mono_depth_loss(depth, 3.0 * depth + 0.7, valid, valid) < 1e-10
+    assert losses.mono_depth_loss(depth, 2.0 / depth + 0.1, valid, valid, prior_kind="disparity") < 1e-10
+    warped = 3.0 * depth + 0.7 + 0.3 * torch.rand_like(depth)
+    assert losses.mono_depth_loss(depth, warped, valid, valid) > 1e-4
+    # a disparity prior read as depth does not fit
+    assert losses.mono_depth_loss(depth, 2.0 / depth, valid, valid) > 1e-3
+
+
+def test_depth_loss_gradient_pulls_towards_the_prior():
+    depth = (1.0 + torch.rand(16, 16, 1)).requires_grad_(True)
+    prior = depth.detach().clone()
+    prior[:8] += 0.5
+    valid = torch.ones(16, 16, 1, dtype=torch.bool)
+    losses.mono_depth_loss(depth, prior, valid, valid).backward()
+    assert depth.grad.abs().sum() > 0
+
+
+def test_normal_prior_and_consistency_losses():
+    n = torch.nn.functional.normalize(torch.randn(8, 8, 3), dim=-1)
+    valid = torch.ones(8, 8, 1, dtype=torch.bool)
+    assert losses.normal_prior_loss(n * 0.7, n, n, valid, valid) < 1e-6  # rendered normals need not be unit
+    assert losses.normal_prior_loss(n, n, -n, valid, valid) == pytest.approx(4.0, abs=1e-5)
+    assert losses.normal_consistency_loss(n * 0.5, n, torch.ones(8, 8, 1)) < 1e-6
+
+
+def test_semantic_loss_prefers_correct_labels():
+    labels = torch.randint(0, 4, (8, 8), dtype=torch.uint8)
+    right = torch.nn.functional.one_hot(labels.long(), 4).float()
+    wrong = torch.roll(right, 1, dims=-1)
+    assert losses.semantic_loss(right, labels) < 0.01 < 1.0 < losses.semantic_loss(wrong, labels)
+    labels_ignored = torch.full_like(labels, 255)
+    assert losses.semantic_loss(wrong, labels_ignored) == 0
+    assert losses.semantic_loss(right, soft_labels=right) < 0.01
+
+
+def test_decode_surfels_shapes_and_frustum_selection():
+    anchors = torch.tensor([[0.0, 0.0, 2.0], [0.0, 0.0, -2.0], [10.0, 0.0, 2.0]])
+    viewmat, K = torch.eye(4), torch.tensor([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    selected = frustum_anchor_mask(anchors, viewmat, K, 64, 48, near=0.01)
+    assert selected.tolist() == [True, False, False]
+    params = init_anchor_params(anchors, 0.05, 8, 8, offsets_per_anchor=3)
+    decoders = SurfelDecoders(8, 8, 3, 16)
+    surfels = decode_surfels(params, decoders, torch.zeros(3), selected)
+    n = surfels.means.shape[0]
+    assert 0 < n <= 3 and surfels.quats.shape == (n, 4) and surfels.scales.shape == (n, 2)
+    assert torch.all(surfels.opacities > 0) and torch.all(surfels.anchor_index == 0)
+    assert surfels.semantic_logits.shape == (n, 4) and torch.all((surfels.colors >= 0) & (surfels.colors <= 1))
+    assert torch.all(surfels.slot_index < 3)

@@ -1,0 +1,114 @@
+"""End to end: atlasgs-small trains inside nerfstudio's own Trainer on the CPU, and resumes."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+from atlasgs_ns.configs.method_configs import build_trainer_config
+
+STEPS = 240
+
+
+def _config(scene: Path, out: Path, steps: int = STEPS, load_dir: Path | None = None):
+    config = build_trainer_config("atlasgs-small", "indoor")
+    config.pipeline.datamanager.data = scene
+    config.pipeline.datamanager.dataparser.downscale_factor = 1
+    config.pipeline.datamanager.dataparser.eval_mode = "all"
+    config.output_dir = out
+    config.vis = "tensorboard"
+    config.max_num_iterations = steps
+    config.steps_per_save = 120
+    config.save_only_latest_checkpoint = False
+    config.load_dir = load_dir
+    config.set_timestamp()
+    model = config.pipeline.model
+    model.voxel_size_m = 0.15
+    model.growth.start_step, model.growth.stop_step, model.growth.interval = 30, 200, 30
+    model.growth.grad_threshold = 2e-5  # tiny images: small screen-space gradients
+    model.growth.min_opacity = 0.08  # surfels start at ~0.1: prune those the optimizer fades, within 240 steps
+    model.losses.distortion_start, model.losses.normal_consistency_start = 100, 150
+    return config
+
+
+@torch.no_grad()
+def _train_view_scores(pipeline):
+    pipeline.eval()
+    l1, correct, total, majority = [], 0, 0, torch.zeros(4)
+    for camera, batch in pipeline.datamanager.fixed_indices_eval_dataloader:
+        out = pipeline.model.get_outputs_for_camera(camera)
+        l1.append((out["rgb"] - batch["image"][..., :3]).abs().mean())
+        labels = batch["semantics"].long()
+        valid = labels != 255
+        correct += int((out["semantics_probs"].argmax(-1)[valid] == labels[valid]).sum())
+        total += int(valid.sum())
+        majority += torch.bincount(labels[valid], minlength=4).float()
+    pipeline.train()
+    return float(torch.stack(l1).mean()), correct / total, float(majority.max() / majority.sum())
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    from scene_factory import write_tiny_scene
+
+    root = tmp_path_factory.mktemp("model")
+    scene = write_tiny_scene(root / "scene", n_images=6, hw=(48, 64))
+    config = _config(scene, root / "runs")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        trainer = config.setup(local_rank=0, world_size=1)
+        trainer.setup()
+        before = _train_view_scores(trainer.pipeline)
+        anchors_before = trainer.pipeline.model.num_anchors
+        trainer.train()
+        after = _train_view_scores(trainer.pipeline)
+    return {"scene": scene, "root": root, "config": config, "trainer": trainer, "before": before, "after": after,
+            "anchors_before": anchors_before}
+
+
+def test_photometric_error_falls(trained):
+    l1_before, l1_after = trained["before"][0], trained["after"][0]
+    assert l1_after < 0.6 * l1_before, (l1_before, l1_after)
+
+
+def test_anchors_grow_and_get_pruned(trained):
+    totals = trained["trainer"].pipeline.model.refine_totals
+    assert totals["refinements"] >= 4
+    assert totals["grown"] > 0 and totals["pruned"] > 0, totals
+
+
+def test_rendered_semantics_agree_with_labels(trained):
+    accuracy, majority = trained["after"][1], trained["after"][2]
+    assert accuracy > max(0.8, majority + 0.2), (accuracy, majority)
+
+
+def test_checkpoint_resumes_same_parameters_and_step(trained, tmp_path):
+    trainer = trained["trainer"]
+    ckpt_dir = trainer.checkpoint_dir
+    ckpts = sorted(ckpt_dir.glob("step-*.ckpt"))
+    assert ckpts, "trainer wrote no checkpoint"
+    # nerfstudio loads with torch.load's default (weights_only=True on torch >= 2.6): it must work as is.
+    state = torch.load(ckpts[-1], map_location="cpu")
+    final_step = state["step"]
+    assert final_step == STEPS - 1
+
+    config = _config(trained["scene"], tmp_path / "resumed", steps=STEPS + 20, load_dir=ckpt_dir)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        resumed = config.setup(local_rank=0, world_size=1)
+        resumed.setup()
+    original_model, resumed_model = trainer.pipeline.model, resumed.pipeline.model
+    assert resumed._start_step == final_step + 1
+    assert resumed_model.num_anchors == original_model.num_anchors
+    for name, value in original_model.state_dict().items():
+        torch.testing.assert_close(resumed_model.state_dict()[name], value, msg=f"{name} differs after resume")
+    # and training goes on from there with the optimizer state attached to the resized parameters
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        resumed.train()
+    assert resumed_model.num_anchors > 0
+    optimizer = resumed.optimizers.optimizers["offsets"]
+    assert optimizer.param_groups[0]["params"][0] is resumed_model.anchor_params["offsets"]
