@@ -1,6 +1,6 @@
 """`atlasgs-eval-mesh`: mesh metrics of a predicted mesh against a scene's gt/mesh.ply.
 
-Cameras come from SCENE/sparse/0 (or SCENE/colmap/sparse/0) through pycolmap; PINHOLE and
+Cameras come from SCENE/sparse/0 (or SCENE/colmap/sparse/0) through the project's COLMAP reader; PINHOLE and
 SIMPLE_PINHOLE only. Prints a table and optionally writes the metrics as JSON (atomically,
 never replacing an existing file unless --overwrite).
 """
@@ -56,48 +56,19 @@ def find_sparse_dir(scene: Path) -> Path:
     raise EvalInputError(f"{scene}: no COLMAP model found (looked for {scene / 'sparse/0'} and {scene / 'colmap/sparse/0'})")
 
 
-def _pose_matrix(image) -> np.ndarray:
-    cam_from_world = image.cam_from_world
-    if callable(cam_from_world):  # pycolmap >= 3.12: method; earlier: property
-        cam_from_world = cam_from_world()
-    viewmat = np.eye(4)
-    viewmat[:3, :4] = np.asarray(cam_from_world.matrix(), dtype=np.float64)
-    return viewmat
-
-
 def load_colmap_cameras(sparse_dir: Path) -> list[PinholeCamera]:
-    """One PinholeCamera per registered image of the COLMAP model, sorted by image name."""
-    import pycolmap
+    """One PinholeCamera per registered image of the COLMAP model, sorted by image name.
+
+    Uses the project's COLMAP reader (nerfstudio's parser), so it works where pycolmap is missing.
+    """
+    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract import SceneDataError
 
     try:
-        rec = pycolmap.Reconstruction(str(sparse_dir))
-    except Exception as exc:  # pycolmap raises plain RuntimeError/ValueError on bad files
-        raise EvalInputError(f"{sparse_dir}: cannot read COLMAP model: {exc}") from exc
-    cameras = []
-    for image in sorted(rec.images.values(), key=lambda im: im.name):
-        has_pose = getattr(image, "has_pose", True)
-        if callable(has_pose):
-            has_pose = has_pose()
-        if not has_pose:
-            continue
-        cam = rec.cameras[image.camera_id]
-        model = cam.model.name if hasattr(cam.model, "name") else str(cam.model)
-        p = np.asarray(cam.params, dtype=np.float64)
-        if model == "PINHOLE":
-            fx, fy, cx, cy = p
-        elif model == "SIMPLE_PINHOLE":
-            fx, cx, cy = p
-            fy = fx
-        else:
-            raise EvalInputError(
-                f"{sparse_dir}: camera {cam.camera_id} of image {image.name} has model {model}; "
-                "only PINHOLE and SIMPLE_PINHOLE are supported (undistort the images first)"
-            )
-        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        cameras.append(PinholeCamera(K, _pose_matrix(image), int(cam.width), int(cam.height)))
-    if not cameras:
-        raise EvalInputError(f"{sparse_dir}: COLMAP model has no registered images")
-    return cameras
+        model = read_colmap_model(sparse_dir)
+    except SceneDataError as exc:
+        raise EvalInputError(str(exc)) from exc
+    return [PinholeCamera(v.K, v.world_to_camera, v.width, v.height) for v in sorted(model.views, key=lambda v: v.name)]
 
 
 def load_nonempty_mesh(path: Path, role: str) -> TriangleMesh:

@@ -5,8 +5,12 @@ front to back by centre depth inside each tile -> for chunks of `chunk` surfels 
 the ray-splat intersection for all 256 pixels x chunk surfels at once, alpha with the screen-space
 low-pass filter, log-space transmittance with gsplat's skip (alpha < 1/255) and early termination
 (stop before T would fall to 1e-4), and accumulate weighted channels with one batched matmul.
-Tiles whose pixels are all terminated drop out of later chunks, so memory is bounded by
-tiles x 256 x chunk per step (plus what autograd keeps).
+Tiles whose pixels are all terminated drop out of later chunks.
+
+Two compositors compute the same thing: `composite="fused"` (default, torch_composite.py: a custom
+autograd Function that recomputes in backward, memory bounded per step) and `composite="autograd"`
+(`composite_tiles_autograd` below: plain autograd through every intermediate; slow, kept as the
+reference the fused backward is tested against).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from .projection import (
     TILE_SIZE,
     TRANSMITTANCE_MIN,
 )
+from .torch_composite import DEFAULT_MAX_PAIRS, CompositeResult, composite_tiles_fused
 
 
 @dataclass
@@ -78,15 +83,7 @@ def bin_surfels_to_tiles(
     return TileBins(table, counts, tiles_x, tiles_y)
 
 
-@dataclass
-class CompositeResult:
-    channels: Float[Tensor, "H W D"]  # sum_i w_i * channel_i (includes a leading alpha channel)
-    detached: Optional[Float[Tensor, "H W E"]]
-    distortion: Optional[Float[Tensor, "H W 1"]]
-    median_ids: Int[Tensor, "H W"]  # surfel id of the median-depth surfel, -1 = none
-
-
-def composite_tiles(
+def composite_tiles_autograd(
     homographies: Float[Tensor, "N 3 3"],
     means2d: Float[Tensor, "N 2"],
     opacities: Float[Tensor, "N"],
@@ -100,7 +97,7 @@ def composite_tiles(
     chunk: int = 64,
     tile_size: int = TILE_SIZE,
 ) -> CompositeResult:
-    """Front-to-back alpha compositing of binned surfels; see module docstring."""
+    """Reference compositor: plain autograd through every per-pair intermediate (slow, memory-hungry)."""
     N, D = channels.shape
     dev, dt = channels.device, channels.dtype
     n_tiles, L = bins.table.shape
@@ -215,7 +212,10 @@ def rasterize_torch(
     need_distortion: bool = True,
     chunk: int = 64,
     radius_clip: float = 0.0,
+    composite: str = "fused",
+    max_pairs: int = DEFAULT_MAX_PAIRS,
 ) -> "RawRender":
+    """Torch backend of `rasterize_surfels` (options: chunk, radius_clip, composite, max_pairs)."""
     from .projection import homography_and_inverse_depth, perturb_centre, project_surfels
     from .types import RawRender
 
@@ -227,10 +227,15 @@ def rasterize_torch(
     bins = bin_surfels_to_tiles(proj.means2d.detach(), proj.radii, proj.depths.detach(), width, height)
     C = features.shape[1]
     channels = torch.cat([opacities.new_ones(means.shape[0], 1), features, proj.normals, inv_depth], dim=-1)
-    comp = composite_tiles(
-        W, proj.means2d, opacities, channels, proj.depths, bins, width, height,
-        detached_channels=detached_features, need_distortion=need_distortion, chunk=chunk,
-    )
+    args = (W, proj.means2d, opacities, channels, proj.depths, bins, width, height)
+    if composite == "fused":
+        comp = composite_tiles_fused(*args, detached_channels=detached_features,
+                                     need_distortion=need_distortion, chunk=chunk, max_pairs=max_pairs)
+    elif composite == "autograd":
+        comp = composite_tiles_autograd(*args, detached_channels=detached_features,
+                                        need_distortion=need_distortion, chunk=chunk)
+    else:
+        raise ValueError(f"rasterize_torch: unknown composite {composite!r} (fused, autograd)")
     ch = comp.channels
     return RawRender(
         features=ch[..., 1 : 1 + C],

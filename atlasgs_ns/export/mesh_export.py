@@ -1,0 +1,88 @@
+"""`ns-export atlasgs-mesh`: TSDF mesh of a trained atlasgs or splatfacto run, in the input's metric frame."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional, Tuple
+
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+from atlasgs_ns.fusion.fuse import fuse_tsdf
+from atlasgs_ns.fusion.mesh_io import write_mesh
+
+
+@dataclass
+class ExportAtlasGSMesh:
+    """Render depth and colour for the training views and fuse them into a triangle mesh (TSDF).
+
+    The mesh is written in the frame and units of the scene's COLMAP model (sparse/0), not in
+    nerfstudio's normalised frame. Works for atlasgs and splatfacto runs.
+    """
+
+    load_config: Path
+    """Path to the run's config.yml."""
+    output_dir: Path
+    """Folder for mesh.ply and export.json (created; existing files are never overwritten unless --overwrite)."""
+    voxel_size: float = 0.01
+    """TSDF voxel size in scene units (metres)."""
+    sdf_trunc: Optional[float] = None
+    """Truncation distance in scene units; default 5 voxels."""
+    depth_trunc: float = 8.0
+    """Depth beyond this distance (scene units) is ignored."""
+    depth_output: Literal["depth", "depth_median"] = "depth"
+    """Which rendered depth to fuse (splatfacto only has 'depth')."""
+    min_accumulation: float = 0.5
+    """Pixels with less accumulated opacity are not fused."""
+    crop_box: Optional[Tuple[float, float, float, float, float, float]] = None
+    """xmin ymin zmin xmax ymax zmax in scene units; faces outside are removed."""
+    min_cluster_triangles: int = 0
+    """Remove connected components with fewer triangles (0 keeps everything)."""
+    backend: Literal["auto", "open3d", "torch"] = "auto"
+    """'open3d' (CPU), 'torch' (CPU or GPU, no open3d needed), or 'auto' (torch on CUDA, else open3d)."""
+    downscale: int = 1
+    """Render the views at 1/downscale resolution."""
+    overwrite: bool = False
+
+    def main(self) -> None:
+        from nerfstudio.utils.eval_utils import eval_setup
+        from nerfstudio.utils.rich_utils import CONSOLE
+
+        from atlasgs_ns.export.render_views import render_depth_frames
+
+        mesh_path = self.output_dir / "mesh.ply"
+        if mesh_path.exists() and not self.overwrite:
+            raise FileExistsError(f"{mesh_path}: exists; pass --overwrite to replace it")
+        if not self.load_config.is_file():
+            raise FileNotFoundError(f"{self.load_config}: no such config file")
+        _, pipeline, _, _ = eval_setup(self.load_config, test_mode="inference")
+        columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                   TimeRemainingColumn())
+        with Progress(*columns, console=CONSOLE) as bar:
+            total = len(pipeline.datamanager.train_dataset)
+            task = bar.add_task("Rendering depth", total=total)
+
+            def tick(indices):
+                for i in indices:
+                    yield i
+                    bar.advance(task)
+
+            frames = list(render_depth_frames(pipeline, self.depth_output, self.min_accumulation,
+                                              self.downscale, progress=tick))
+        crop = None if self.crop_box is None else (tuple(self.crop_box[:3]), tuple(self.crop_box[3:]))
+        CONSOLE.print(f"Fusing {len(frames)} views (voxel {self.voxel_size}, backend {self.backend})")
+        mesh = fuse_tsdf(frames, voxel_size=self.voxel_size, sdf_trunc=self.sdf_trunc, depth_trunc=self.depth_trunc,
+                         backend=self.backend, crop_box=crop, min_cluster_triangles=self.min_cluster_triangles,
+                         progress=True)
+        if mesh.is_empty():
+            raise RuntimeError("TSDF fusion produced an empty mesh: check --depth-trunc, --voxel-size and the run")
+        write_mesh(mesh_path, mesh, overwrite=self.overwrite)
+        info = {"mesh": str(mesh_path), "vertices": mesh.num_vertices, "faces": mesh.num_faces,
+                "views": len(frames), "voxel_size": self.voxel_size, "depth_output": self.depth_output,
+                "config": str(self.load_config), "frame": "original COLMAP (sparse/0) world frame"}
+        tmp = self.output_dir / ".export.json.tmp"
+        tmp.write_text(json.dumps(info, indent=2))
+        os.replace(tmp, self.output_dir / "export.json")
+        CONSOLE.print(f"[bold green]Wrote {mesh_path} ({mesh.num_faces} faces)")

@@ -1,0 +1,99 @@
+"""Benchmark: train methods on one scene, mesh each with the same exporter, score with the same evaluator.
+
+    python benchmarks/compare_methods.py --scene SCENE --steps 7000 --methods atlasgs splatfacto --out OUT
+
+Each method trains in its own process (atlasgs_ns.bench.train_and_measure), is exported with
+`python -m atlasgs_ns.export` (= `ns-export atlasgs-mesh`) and evaluated with atlasgs_ns.eval.eval_mesh.
+Writes OUT/results.json and OUT/table.md and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+# method name -> ns-train arguments (ablations are presets plus flags)
+METHODS = {
+    "atlasgs": ["atlasgs"],
+    "atlasgs-no-priors": ["atlasgs", "--pipeline.model.losses.depth", "0", "--pipeline.model.losses.normal", "0"],
+    "splatfacto": ["splatfacto"],
+}
+NO_EVAL = ["--vis", "tensorboard", "--steps-per-eval-image", "1000000", "--steps-per-eval-all-images", "1000000",
+           "--steps-per-eval-batch", "0", "--steps-per-save", "1000000"]
+
+
+def run(cmd, log: Path) -> int:
+    print("$", " ".join(cmd), flush=True)
+    with log.open("w") as handle:
+        return subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT).returncode
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scene", type=Path, required=True)
+    ap.add_argument("--steps", type=int, default=7000)
+    ap.add_argument("--methods", nargs="+", default=["atlasgs", "splatfacto"])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--voxel-size", type=float, default=0.01)
+    ap.add_argument("--runs", type=Path, default=Path("/tmp/runs"))
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    py = sys.executable
+    results = {}
+    for name in args.methods:
+        started = time.time()
+        train_json = args.out / f"{name}.train.json"
+        method_args = METHODS[name]
+        data_args = ["atlasgs-data"] if method_args[0] == "splatfacto" else []
+        cmd = [py, "-m", "atlasgs_ns.bench.train_and_measure", "--out", str(train_json), "--",
+               *method_args, "--data", str(args.scene), "--max-num-iterations", str(args.steps),
+               "--output-dir", str(args.runs / name), "--experiment-name", name, *NO_EVAL, *data_args]
+        if run(cmd, args.out / f"{name}.train.log") != 0:
+            results[name] = {"error": "training failed (see log)"}
+            continue
+        train = json.loads(train_json.read_text())
+        config = Path(train["output_dir"]) / "config.yml"
+        mesh_dir = args.out / f"{name}_mesh"
+        export_started = time.time()
+        cmd = [py, "-m", "atlasgs_ns.export", "--load-config", str(config), "--output-dir", str(mesh_dir),
+               "--voxel-size", str(args.voxel_size), "--backend", "torch", "--overwrite"]
+        if run(cmd, args.out / f"{name}.export.log") != 0:
+            results[name] = {**train, "error": "export failed (see log)"}
+            continue
+        export_seconds = time.time() - export_started
+        metrics_json = args.out / f"{name}.metrics.json"
+        cmd = [py, "-m", "atlasgs_ns.eval.eval_mesh", "--pred", str(mesh_dir / "mesh.ply"), "--scene", str(args.scene),
+               "--output", str(metrics_json), "--overwrite", "--backend", "torch"]
+        if run(cmd, args.out / f"{name}.eval.log") != 0:
+            results[name] = {**train, "error": "evaluation failed (see log)"}
+            continue
+        metrics = json.loads(metrics_json.read_text())
+        results[name] = {**train, "export_seconds": round(export_seconds, 1), **metrics,
+                         "total_seconds": round(time.time() - started, 1)}
+        (args.out / "results.json").write_text(json.dumps(results, indent=2))
+    rows = ["| method | steps | train s | s/1k steps | peak GPU GiB | primitives | test PSNR | Acc cm | Comp cm | CD cm | Prec % | Recall % | F1 % |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        if "error" in r:
+            rows.append(f"| {name} | {r.get('error')} |" + " |" * 11)
+            continue
+        prims = r.get("anchors", r.get("gaussians", ""))
+        rows.append(
+            f"| {name} | {r['steps']} | {r['train_seconds']} | {r['seconds_per_1k_steps']} | {r['peak_gpu_memory_gib']} | "
+            f"{prims} | {r.get('test_psnr', float('nan')):.2f} | {r['Acc']:.2f} | {r['Comp']:.2f} | {r['CD']:.2f} | "
+            f"{r['Prec']:.1f} | {r['Recall']:.1f} | {r['F1']:.1f} |")
+    table = "\n".join(rows)
+    tmp = args.out / ".table.md.tmp"
+    tmp.write_text(table + "\n")
+    os.replace(tmp, args.out / "table.md")
+    (args.out / "results.json").write_text(json.dumps(results, indent=2))
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

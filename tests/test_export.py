@@ -1,0 +1,130 @@
+"""`ns-export atlasgs-mesh`: the hook mechanism and a real export through the installed executable."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import warnings
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+NS_EXPORT = BIN / "ns-export"
+NERFSTUDIO_SUBCOMMANDS = ("pointcloud", "tsdf", "poisson", "marching-cubes", "cameras", "gaussian-splat")
+
+
+def _run(args, **kwargs):
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    return subprocess.run(args, capture_output=True, text=True, timeout=600, env=env, **kwargs)
+
+
+@pytest.mark.skipif(not NS_EXPORT.exists(), reason="ns-export is not installed next to this interpreter")
+def test_ns_export_lists_our_subcommand_and_keeps_nerfstudios():
+    result = _run([str(NS_EXPORT), "--help"])
+    assert result.returncode == 0, result.stderr[-2000:]
+    for name in NERFSTUDIO_SUBCOMMANDS + ("atlasgs-mesh",):
+        assert name in result.stdout, f"'{name}' missing from ns-export --help"
+    sub = _run([str(NS_EXPORT), "atlasgs-mesh", "--help"])
+    assert sub.returncode == 0 and "--voxel-size" in sub.stdout and "--load-config" in sub.stdout
+    assert _run([str(NS_EXPORT), "tsdf", "--help"]).returncode == 0
+
+
+def test_hook_extends_a_fresh_commands_union_once():
+    import importlib
+
+    import atlasgs_ns_export_hook as _export_hook
+
+    exporter = importlib.import_module("nerfstudio.scripts.exporter")
+    assert _export_hook.extend_commands(exporter)  # already extended: stays extended, no duplicate
+    import typing
+
+    members = typing.get_args(typing.get_args(exporter.Commands)[0])
+    names = [typing.get_args(m)[1].name for m in members]
+    assert names.count("atlasgs-mesh") == 1 and set(NERFSTUDIO_SUBCOMMANDS) <= set(names)
+
+
+def test_wheel_ships_the_pth_in_its_record(tmp_path):
+    """pip removes exactly what RECORD lists, so uninstall takes the .pth away with the package;
+    nerfstudio's own RECORD does not list it, so reinstalling nerfstudio leaves it in place."""
+    result = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path),
+                   str(REPO)])
+    assert result.returncode == 0, result.stderr[-2000:]
+    wheel = next(tmp_path.glob("atlasgs_ns-*.whl"))
+    with zipfile.ZipFile(wheel) as zf:
+        names = zf.namelist()
+        record = zf.read(next(n for n in names if n.endswith("RECORD"))).decode()
+        pth = zf.read("atlasgs_ns_export.pth").decode()
+    assert "atlasgs_ns_export.pth" in names and "atlasgs_ns_export.pth," in record
+    assert "atlasgs_ns_export_hook" in pth and "atlasgs_ns_export_hook.py" in names
+    import importlib.metadata as md
+
+    nerfstudio_files = [str(f) for f in (md.distribution("nerfstudio").files or [])]
+    assert not any("atlasgs" in f for f in nerfstudio_files)
+
+
+def test_stale_pth_without_the_package_is_harmless(tmp_path):
+    site = tmp_path / "site"
+    site.mkdir()
+    from atlasgs_ns._pth_line import PTH_LINE, PTH_NAME
+
+    (site / PTH_NAME).write_text(PTH_LINE)
+    code = f"import site, sys; sys.path[:] = [p for p in sys.path if 'site-packages' not in p and '{REPO}' not in p]; site.addsitedir('{site}'); print('ok')"
+    result = _run([sys.executable, "-S", "-c", code], cwd=tmp_path)
+    assert result.returncode == 0 and result.stdout.strip() == "ok" and result.stderr == ""
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    from scene_factory import write_tiny_scene
+
+    from atlasgs_ns.configs.method_configs import build_trainer_config
+
+    root = tmp_path_factory.mktemp("export")
+    scene = write_tiny_scene(root / "scene", n_images=6, hw=(48, 64))
+    config = build_trainer_config("atlasgs-small", "indoor")
+    config.pipeline.datamanager.data = scene
+    config.pipeline.datamanager.dataparser.downscale_factor = 1
+    config.pipeline.datamanager.dataparser.eval_mode = "all"
+    config.pipeline.model.voxel_size_m = 0.15
+    config.output_dir = root / "runs"
+    config.vis = "tensorboard"
+    config.max_num_iterations = 150
+    config.steps_per_save = 150
+    config.set_timestamp()
+    config.save_config()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        trainer = config.setup(local_rank=0, world_size=1)
+        trainer.setup()
+        trainer.train()
+    return root, config.get_base_dir() / "config.yml", trainer
+
+
+@pytest.mark.skipif(not NS_EXPORT.exists(), reason="ns-export is not installed next to this interpreter")
+def test_export_through_the_real_executable_writes_a_metric_mesh(tiny_run):
+    root, config_path, _ = tiny_run
+    out = root / "mesh_out"
+    args = [str(NS_EXPORT), "atlasgs-mesh", "--load-config", str(config_path), "--output-dir", str(out),
+            "--voxel-size", "0.05", "--backend", "open3d"]
+    result = _run(args, cwd=root)
+    assert result.returncode == 0, (result.stdout[-3000:], result.stderr[-3000:])
+    from atlasgs_ns.fusion.mesh_io import read_mesh
+
+    mesh = read_mesh(out / "mesh.ply")
+    assert mesh.num_faces > 500
+    # metric, original frame: the tiny room spans x,y in [-2, 2], z in [0, 2.5] (nerfstudio's frame is ~[-1, 1])
+    lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+    assert np.all(lo > [-2.3, -2.3, -0.3]) and np.all(hi < [2.3, 2.3, 2.8]) and (hi - lo).max() > 2.0
+    info = json.loads((out / "export.json").read_text())
+    assert info["faces"] == mesh.num_faces and info["views"] == 6
+    # a second export refuses to overwrite the user's mesh
+    again = _run(args, cwd=root)
+    assert again.returncode != 0 and "exists" in (again.stderr + again.stdout)
+    assert read_mesh(out / "mesh.ply").num_faces == mesh.num_faces
