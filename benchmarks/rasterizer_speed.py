@@ -1,7 +1,10 @@
 """Forward and forward+backward time of the surfel rasterizer backends at several sizes.
 
 Usage: python benchmarks/rasterizer_speed.py [--device cpu|cuda] [--backends torch,gsplat] [--repeats 3]
-Prints a table: backend, resolution, N, fwd ms, fwd+bwd ms, device (median of repeats after a warm-up).
+    [--threads T] [--composite fused|autograd] [--max-n N]
+Prints a table: backend, resolution, N, fwd ms and fwd+bwd ms as "best / median" of the repeats
+(after one warm-up), device. --composite picks the torch backend's compositor (autograd = the slow
+reference path). On a shared CPU, --threads 1 is often faster than oversubscribed cores.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ def sync(dev):
         torch.cuda.synchronize()
 
 
-def time_once(scene, backend, backward: bool) -> float:
+def time_once(scene, backend, backward: bool, options: dict) -> float:
     leaves = {k: scene[k].detach().clone().requires_grad_(backward)
               for k in ["means", "quats", "scales", "opacities", "features"]}
     cam = SurfelCamera(scene["viewmat"], scene["K"], scene["width"], scene["height"])
@@ -35,7 +38,7 @@ def time_once(scene, backend, backward: bool) -> float:
     t0 = time.perf_counter()
     with torch.set_grad_enabled(backward):
         out = rasterize_surfels(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],
-                                leaves["features"], cam, backend=backend)
+                                leaves["features"], cam, backend=backend, **options)
         if backward:
             loss = out.features.sum() + out.depth.sum() + out.normals.sum() + out.distortion.sum() \
                 + out.normals_from_depth.sum() + out.depth_median.sum()
@@ -50,21 +53,28 @@ def main() -> int:
     ap.add_argument("--backends", default=None, help="comma list; default torch (+gsplat on cuda)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--max-n", type=int, default=10**9, help="skip sizes with more surfels")
+    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (CPU)")
+    ap.add_argument("--composite", default="fused", choices=["fused", "autograd"], help="torch compositor")
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     dev = torch.device(args.device)
     backends = args.backends.split(",") if args.backends else (["torch", "gsplat"] if dev.type == "cuda" else ["torch"])
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
-    print("| backend | resolution | N | fwd ms | fwd+bwd ms | device |")
+    print("| backend | resolution | N | fwd ms (best / median) | fwd+bwd ms (best / median) | device |")
     print("|---|---|---|---|---|---|")
     for w, h, n in SIZES:
         if n > args.max_n:
             continue
         scene = random_scene(n, w, h, 0, dev)
         for b in backends:
-            time_once(scene, b, True)  # warm-up
-            fwd = statistics.median(time_once(scene, b, False) for _ in range(args.repeats))
-            both = statistics.median(time_once(scene, b, True) for _ in range(args.repeats))
-            print(f"| {b} | {w}x{h} | {n} | {fwd:.1f} | {both:.1f} | {name} |", flush=True)
+            opts = {"composite": args.composite} if b == "torch" else {}
+            label = f"torch ({args.composite})" if b == "torch" else b
+            time_once(scene, b, True, opts)  # warm-up
+            fwd = [time_once(scene, b, False, opts) for _ in range(args.repeats)]
+            both = [time_once(scene, b, True, opts) for _ in range(args.repeats)]
+            cell = lambda t: f"{min(t):.0f} / {statistics.median(t):.0f}"
+            print(f"| {label} | {w}x{h} | {n} | {cell(fwd)} | {cell(both)} | {name} |", flush=True)
     return 0
 
 

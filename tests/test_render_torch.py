@@ -215,3 +215,86 @@ def test_densification_gradient_and_cheap_outputs():
     (out.alpha[..., 0] * (xs < 24)).sum().backward()
     g = out.means2d.grad
     assert g.shape == (1, 2) and g[0, 0] < 0
+
+
+# ---- custom-autograd compositor (torch_composite.py) against the plain-autograd reference ----
+
+MAPS = ["features", "alpha", "depth", "depth_median", "normals", "normals_from_depth", "distortion",
+        "detached_features"]
+
+
+def random_surfels(n, w, h, seed, dtype, size=1.0):
+    g = torch.Generator().manual_seed(seed)
+    f = 0.9 * w
+    z = 2.0 + 2.0 * torch.rand(n, generator=g, dtype=dtype)
+    xy = (torch.rand(n, 2, generator=g, dtype=dtype) - 0.5) * z[:, None] * torch.tensor([w / f, h / f], dtype=dtype)
+    K = torch.tensor([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]], dtype=dtype)
+    leaves = [torch.cat([xy, z[:, None]], 1), torch.randn(n, 4, generator=g, dtype=dtype),
+              size * (0.03 + 0.1 * torch.rand(n, 2, generator=g, dtype=dtype)), 0.2 + 0.75 * torch.rand(n, generator=g, dtype=dtype),
+              torch.rand(n, 3, generator=g, dtype=dtype), torch.rand(n, 2, generator=g, dtype=dtype)]
+    return leaves, SurfelCamera(torch.eye(4, dtype=dtype), K, w, h)
+
+
+def render_and_grads(leaves, cam, output, weight, **opts):
+    x = [t.clone().requires_grad_(True) for t in leaves]
+    out = rasterize_surfels(*x[:5], cam, detached_features=x[5], backend="torch", **opts)
+    (getattr(out, output) * weight).sum().backward()
+    grads = [t.grad if t.grad is not None else torch.zeros_like(t) for t in x + [out.means2d]]
+    return {k: getattr(out, k).detach() for k in MAPS}, grads
+
+
+@pytest.mark.parametrize("opts", [dict(chunk=8, max_pairs=3000), dict(chunk=64)])
+def test_fused_backward_matches_autograd_reference_for_every_output(opts):
+    # ~50 surfels, float64: several chunks per tile (chunk=8), tiles split into groups (max_pairs)
+    leaves, cam = random_surfels(50, 40, 30, seed=3, dtype=torch.float64)
+    g = torch.Generator().manual_seed(4)
+    for output in MAPS:
+        channels = 3 if output.startswith("normals") else {"features": 3, "detached_features": 2}.get(output, 1)
+        weight = torch.rand(30, 40, channels, generator=g, dtype=torch.float64)
+        ref_maps, ref = render_and_grads(leaves, cam, output, weight, composite="autograd", chunk=opts["chunk"])
+        got_maps, got = render_and_grads(leaves, cam, output, weight, composite="fused", **opts)
+        for k in MAPS:
+            assert torch.allclose(got_maps[k], ref_maps[k], rtol=1e-10, atol=1e-12), (output, k)
+        assert ref_maps["alpha"].max() > 0.9  # overlapping surfels: the suffix terms are exercised
+        for name, a, b in zip(["means", "quats", "scales", "opacities", "features", "detached", "means2d"], got, ref):
+            assert torch.allclose(a, b, rtol=1e-8, atol=1e-10), (output, name, (a - b).abs().max().item())
+        if output != "detached_features":
+            assert got[0].abs().max() > 0, output  # geometry gradient is really there
+        else:
+            assert all(t.abs().max() == 0 for t in got[:4]) and got[5].abs().max() > 0
+
+
+def test_fused_float32_dense_scene_close_to_reference():
+    # the lead's test resolution with a dense scene: pixels terminate (T < 1e-4) inside the lists
+    leaves, cam = random_surfels(2000, 64, 48, seed=5, dtype=torch.float32, size=2.5)
+    weight = torch.rand(48, 64, 3, generator=torch.Generator().manual_seed(6))
+    ref_maps, ref = render_and_grads(leaves, cam, "normals", weight, composite="autograd")
+    got_maps, got = render_and_grads(leaves, cam, "normals", weight)
+    assert (ref_maps["alpha"] > 0.999).float().mean() > 0.5  # T near the 1e-4 stop
+    for k in MAPS:
+        # float32 summation order; normals_from_depth differentiates depth, which divides by alpha
+        assert torch.allclose(got_maps[k], ref_maps[k], rtol=1e-3, atol=1e-4), k
+    assert torch.equal(got_maps["depth_median"] > 0, ref_maps["depth_median"] > 0)
+    for a, b in zip(got[:4] + got[6:], ref[:4] + ref[6:]):  # a normals loss: no feature gradients
+        assert ((a - b).norm() / b.norm()).item() < 1e-4
+    assert got[4].abs().max() == 0 and got[5].abs().max() == 0
+
+
+def test_fused_results_do_not_depend_on_chunking():
+    leaves, cam = random_surfels(300, 48, 40, seed=7, dtype=torch.float64)
+    weight = torch.rand(40, 48, 1, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
+    base_maps, base = render_and_grads(leaves, cam, "distortion", weight)
+    for opts in [dict(chunk=5), dict(chunk=300, max_pairs=1), dict(chunk=16, max_pairs=5000)]:
+        maps, grads = render_and_grads(leaves, cam, "distortion", weight, **opts)
+        for k in MAPS:
+            assert torch.allclose(maps[k], base_maps[k], rtol=1e-10, atol=1e-12), (opts, k)
+        for a, b in zip(grads, base):
+            assert torch.allclose(a, b, rtol=1e-8, atol=1e-10), opts
+
+
+def test_torch_backend_option_errors():
+    m, q, s, o, f = one((0.0, 0.0, 2.0))
+    with pytest.raises(ValueError, match="unknown composite"):
+        rasterize_surfels(m, q, s, o, f, camera(), backend="torch", composite="dense")
+    with pytest.raises(ValueError, match="chunk and max_pairs must be >= 1"):
+        rasterize_surfels(m, q, s, o, f, camera(), backend="torch", chunk=0)
