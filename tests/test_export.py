@@ -119,9 +119,15 @@ def test_export_through_the_real_executable_writes_a_metric_mesh(tiny_run):
 
     mesh = read_mesh(out / "mesh.ply")
     assert mesh.num_faces > 500
-    # metric, original frame: the tiny room spans x,y in [-2, 2], z in [0, 2.5] (nerfstudio's frame is ~[-1, 1])
-    lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
-    assert np.all(lo > [-2.3, -2.3, -0.3]) and np.all(hi < [2.3, 2.3, 2.8]) and (hi - lo).max() > 2.0
+    # metric, original frame: most of the surface lies on the tiny room's walls x,y = +-2, floor z = 0,
+    # ceiling z = 2.5 or the cabinet (in nerfstudio's normalised frame these planes are elsewhere)
+    from scene_factory import CABINET_MAX, CABINET_MIN, ROOM_MAX, ROOM_MIN
+
+    v = mesh.vertices.astype(np.float64)
+    to_room = np.minimum(np.abs(v - ROOM_MIN), np.abs(v - ROOM_MAX)).min(1)
+    inside_cabinet_box = np.all((v > CABINET_MIN - 0.1) & (v < CABINET_MAX + 0.1), axis=1)
+    near_surface = (to_room < 0.15) | inside_cabinet_box
+    assert near_surface.mean() > 0.6, near_surface.mean()
     info = json.loads((out / "export.json").read_text())
     assert info["faces"] == mesh.num_faces and info["views"] == 6
     # a second export refuses to overwrite the user's mesh

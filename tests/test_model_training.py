@@ -5,6 +5,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -29,8 +30,11 @@ def _config(scene: Path, out: Path, steps: int = STEPS, load_dir: Path | None = 
     model.voxel_size_m = 0.15
     model.growth.start_step, model.growth.stop_step, model.growth.interval = 30, 200, 30
     model.growth.grad_threshold = 2e-5  # tiny images: small screen-space gradients
-    model.growth.min_opacity = 0.08  # surfels start at ~0.1: prune those the optimizer fades, within 240 steps
+    # Surfels start at opacity ~0.1 and in 240 steps rarely fade to the paper's 0.005; a threshold above the
+    # start value makes the faintest anchors (about the lowest 5-25 %) go, exercising pruning inside the trainer.
+    model.growth.min_opacity = 0.15
     model.losses.distortion_start, model.losses.normal_consistency_start = 100, 150
+    model.structure.start_3d, model.structure.start_2d, model.structure.reinit_every = 120, 180, 60
     return config
 
 
@@ -83,6 +87,21 @@ def test_anchors_grow_and_get_pruned(trained):
 def test_rendered_semantics_agree_with_labels(trained):
     accuracy, majority = trained["after"][1], trained["after"][2]
     assert accuracy > max(0.8, majority + 0.2), (accuracy, majority)
+
+
+def test_plane_indicators_are_trained_and_match_the_room(trained):
+    """The tiny room's floor is z = 0 and its ceiling z = 2.5 (metres, original frame), gravity +z."""
+    from atlasgs_ns.atlanta.frames import planes_to_original
+
+    model = trained["trainer"].pipeline.model
+    meta = trained["trainer"].pipeline.datamanager.train_dataparser_outputs
+    assert bool(model.planes.valid_gravity) and model.planes.floor_ok
+    original = planes_to_original(model.planes.to_estimate(), meta.dataparser_transform, meta.dataparser_scale)
+    gravity = np.asarray(original.gravity, dtype=np.float64)
+    angle = np.degrees(np.arccos(np.clip(gravity @ np.array([0.0, 0.0, 1.0]), -1, 1)))
+    assert angle < 2.0, angle
+    assert abs(original.floor_offset) < 0.05, original.floor_offset
+    assert model.structure.last_report, "re-initialisation check never ran"
 
 
 def test_checkpoint_resumes_same_parameters_and_step(trained, tmp_path):

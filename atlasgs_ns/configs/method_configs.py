@@ -31,6 +31,7 @@ def optimizers(max_steps: int) -> dict:
         "covariance_mlp": _adam(0.004, 0.004, max_steps),
         "color_mlp": _adam(0.008, 0.00005, max_steps),
         "semantic_mlp": _adam(0.004, 0.0001, max_steps),
+        "plane_indicators": _adam(1e-4, None, max_steps),
     }
 
 

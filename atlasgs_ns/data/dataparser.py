@@ -127,6 +127,8 @@ class AtlasGSDataParser(DataParser):
             "scene_dir": scene,
             "downscale_factor": factor,
             "dataparser_scale": scale,
+            "dataparser_transform": transform,
+            "camera_centres": poses[indices, :3, 3].clone(),
             "image_stems": stems,
         }
         return DataparserOutputs(

@@ -22,6 +22,7 @@ from atlasgs_ns.model.cameras import to_surfel_camera
 from atlasgs_ns.model.decoders import SurfelDecoders
 from atlasgs_ns.model.image_metrics import ImageMetrics
 from atlasgs_ns.model.optimizer_ops import sync_optimizer_params
+from atlasgs_ns.model.structure import StructureConfig, StructureTerms, build_plane_indicators
 from atlasgs_ns.model.visualise import semantic_colormap
 from atlasgs_ns.model.voxel_grid import unique_voxel_centres
 from atlasgs_ns.render import rasterize_surfels
@@ -57,6 +58,7 @@ class AtlasGSModelConfig(ModelConfig):
     mlp_width: int = 32
     growth: GrowthConfig = field(default_factory=GrowthConfig)
     losses: LossWeights = field(default_factory=LossWeights)
+    structure: StructureConfig = field(default_factory=StructureConfig)
     rasterizer_backend: Literal["auto", "gsplat", "torch"] = "auto"
     """'auto' follows the device: gsplat on CUDA, the bundled pure-torch rasterizer elsewhere."""
     near_plane: float = 0.01
@@ -95,6 +97,8 @@ class AtlasGSModel(Model):
             self.config.feature_dim, self.config.semantic_dim, self.config.offsets_per_anchor, self.config.mlp_width
         )
         self.depth_prior_kind = str(metadata.get("depth_prior_kind", "depth"))
+        self.planes = build_plane_indicators(metadata, self.config.scene_kind, self.config.structure)
+        self.structure = StructureTerms(self.planes, self.config.structure, metadata)
         self.ssim = SSIM(data_range=1.0, size_average=True, channel=3)
         self.image_metrics = ImageMetrics()
         self.stats = AnchorStatistics(anchors.shape[0], self.config.offsets_per_anchor, "cpu")
@@ -124,6 +128,7 @@ class AtlasGSModel(Model):
         groups["covariance_mlp"] = list(self.decoders.covariance.parameters())
         groups["color_mlp"] = list(self.decoders.color.parameters())
         groups["semantic_mlp"] = list(self.decoders.semantics.parameters())
+        groups.update(self.planes.param_groups())
         return groups
 
     def get_training_callbacks(self, attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
@@ -165,9 +170,12 @@ class AtlasGSModel(Model):
             near=self.config.near_plane, background=background, backend=self.config.rasterizer_backend,
             detached_features=semantic_probs,
         )
+        alpha = out.alpha
+        extra = {}
         if self.training:
             self._last_pass = (surfels, out, selected)
-        alpha = out.alpha
+            extra = {"surfel_means": surfels.means, "surfel_quats": surfels.quats,
+                     "surfel_semantic_probs": semantic_probs, "world_to_camera_rotation": cam.viewmat[:3, :3]}
         semantics = out.detached_features
         normals_unit = F.normalize(out.normals, dim=-1)
         return {
@@ -182,6 +190,7 @@ class AtlasGSModel(Model):
             "semantics_probs": semantics,
             "semantics_colormap": semantic_colormap(semantics, alpha),
             "background": background,
+            **extra,
         }
 
     @torch.no_grad()
@@ -197,6 +206,8 @@ class AtlasGSModel(Model):
         surfels, out, selected = self._last_pass
         self._last_pass = None
         growth = self.config.growth
+        if self.structure.due_for_reinit(step):
+            self._reinitialise_planes()
         if step >= growth.stop_step and step > growth.start_step:
             return
         device = self.anchor_params["anchors"].device
@@ -219,6 +230,14 @@ class AtlasGSModel(Model):
             self.refine_totals["grown"] += result["grown"]
             self.refine_totals["pruned"] += result["pruned"]
             self.refine_totals["refinements"] += 1
+
+    @torch.no_grad()
+    def _reinitialise_planes(self) -> None:
+        """Decodes every anchor (view direction irrelevant for geometry and semantics) and re-checks the planes."""
+        centre = self.anchor_params["anchors"].mean(0)
+        surfels = decode_surfels(self.anchor_params, self.decoders, centre)
+        probs = torch.softmax(surfels.semantic_logits, dim=-1)
+        self.structure.reinitialise(surfels.means, surfels.quats, probs, self.optimizers.get("plane_indicators"))
 
     # ---------------------------------------------------------------------------------------- losses
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
@@ -258,7 +277,23 @@ class AtlasGSModel(Model):
             loss["normal_consistency_loss"] = w.normal_consistency * losses.normal_consistency_loss(
                 outputs["normals"], outputs["depth_normals"], outputs["accumulation"]
             )
+        if self.training and "surfel_means" in outputs:
+            loss.update(self._structure_losses(outputs))
         return loss
+
+    def _structure_losses(self, outputs) -> Dict[str, Tensor]:
+        weight, terms, out = self.config.structure.weight, self.structure, {}
+        if weight <= 0:
+            return out
+        if terms.active_3d(self.step):
+            l3d = terms.loss_3d(outputs["surfel_means"], outputs["surfel_quats"], outputs["surfel_semantic_probs"])
+            if l3d is not None:
+                out["structure_3d_loss"] = weight * l3d
+        if terms.active_2d(self.step):
+            l2d = terms.loss_2d(outputs["world_to_camera_rotation"], outputs["depth_normals"], outputs["semantics_probs"])
+            if l2d is not None:
+                out["structure_2d_loss"] = weight * l2d
+        return out
 
     def get_image_metrics_and_images(self, outputs, batch) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
         gt = self._gt_rgb(batch, outputs["background"]).to(outputs["rgb"])

@@ -1,0 +1,147 @@
+"""Glue between the model and the Atlanta-world package: plane indicator set-up, re-initialisation and
+the structure losses (paper §3.3), with start steps and weights from the config."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional
+
+import torch
+import torch.nn.functional as F
+from jaxtyping import Float
+from nerfstudio.utils.rich_utils import CONSOLE
+from torch import Tensor
+
+from atlasgs_ns.atlanta.frames import planes_to_original
+from atlasgs_ns.atlanta.init import PlaneInitConfig, init_from_sfm, maybe_reinitialise, vote_labels_from_observations
+from atlasgs_ns.atlanta.losses import indicator_structure_loss_3d, structure_loss_2d
+from atlasgs_ns.atlanta.planes import PlaneIndicators
+from atlasgs_ns.atlanta.wall_directions import estimate_wall_directions, to_tensor, wall_direction_loss
+from atlasgs_ns.data import contract
+from atlasgs_ns.data.resize import resize_labels
+from atlasgs_ns.render.projection import quat_to_rotmat
+
+
+@dataclass
+class StructureConfig:
+    """Atlanta-world structure terms. L_reg = L_3D + L_2D, weighted by `weight` (lambda_3 = 0.1)."""
+
+    enabled: bool = True
+    weight: float = 0.1
+    start_3d: int = 7000
+    use_2d: bool = True
+    start_2d: int = 20000
+    reinit_every: int = 2000
+    """From start_3d on, compare the indicators with the semantic Gaussians this often (and re-initialise
+    on disagreement, paper appendix)."""
+    wall_direction_weight: float = 0.0
+    """Beyond the paper: pull wall surfels onto the estimated dominant wall directions (0 = off)."""
+    init: PlaneInitConfig = field(default_factory=PlaneInitConfig)
+
+
+def surfel_normals_world(quats: Float[Tensor, "N 4"]) -> Float[Tensor, "N 3"]:
+    """Unit normal (third axis of the surfel's rotation) of each surfel, world frame, arbitrary sign."""
+    return quat_to_rotmat(F.normalize(quats, dim=-1))[..., :, 2]
+
+
+def _label_maps_loader(metadata: Dict):
+    files: Optional[List] = metadata.get("semantics_filenames")
+    factor = int(metadata.get("downscale_factor", 1))
+    if files is None:
+        return None
+
+    def load(index: int):
+        if index >= len(files):
+            return None
+        hw = contract.peek_map_hw(files[index])
+        labels, _ = contract.read_semantics(files[index], hw)
+        return resize_labels(labels, (hw[0] // factor, hw[1] // factor)) if factor > 1 else labels
+
+    return load
+
+
+def build_plane_indicators(metadata: Dict, scene_kind: str, config: StructureConfig) -> PlaneIndicators:
+    """Plane indicators initialised from the semantically lifted SfM points (majority vote along tracks)."""
+    planes = PlaneIndicators(has_ceiling=scene_kind == "indoor")
+    loader = _label_maps_loader(metadata)
+    if not config.enabled:
+        return planes
+    if loader is None or "sfm_observations" not in metadata:
+        warnings.warn("no semantics: plane indicators start invalid; the structure terms stay off until the "
+                      "semantic Gaussians provide an estimate")
+        return planes
+    xyz = metadata["points3D_xyz"]
+    obs = metadata["sfm_observations"]
+    labels = vote_labels_from_observations(len(xyz), obs["point_index"], obs["image_index"], obs["xy"], loader)
+    scale = float(metadata.get("dataparser_scale", 1.0))
+    result = init_from_sfm(planes, xyz, labels, metadata.get("camera_centres"), scale=scale,
+                           transform=metadata.get("dataparser_transform"), config=config.init)
+    if result["original"] is not None:
+        CONSOLE.print(f"Plane indicators from SfM points (original frame, metres): {result['original'].as_dict()}")
+    return planes
+
+
+class StructureTerms:
+    """Re-initialisation schedule and losses; holds no parameters (those live in PlaneIndicators)."""
+
+    def __init__(self, planes: PlaneIndicators, config: StructureConfig, metadata: Dict):
+        self.planes = planes
+        self.config = config
+        self.scale = float(metadata.get("dataparser_scale", 1.0))
+        self.transform = metadata.get("dataparser_transform")
+        centres = metadata.get("camera_centres")
+        self.camera_centres = None if centres is None else torch.as_tensor(centres).float()
+        self.wall_directions: Optional[Tensor] = None
+        self.last_report: Dict = {}
+
+    def active_3d(self, step: int) -> bool:
+        return self.config.enabled and step >= self.config.start_3d
+
+    def active_2d(self, step: int) -> bool:
+        return self.config.enabled and self.config.use_2d and step >= self.config.start_2d
+
+    def due_for_reinit(self, step: int) -> bool:
+        return self.config.enabled and step >= self.config.start_3d and (step - self.config.start_3d) % max(
+            self.config.reinit_every, 1) == 0
+
+    @torch.no_grad()
+    def reinitialise(self, means: Tensor, quats: Tensor, probs: Tensor,
+                     optimizer: Optional[torch.optim.Optimizer]) -> Dict:
+        """Paper appendix: re-initialise from the semantic Gaussians when they disagree; then report the
+        dominant wall directions (beyond the paper)."""
+        centres = None if self.camera_centres is None else self.camera_centres.cpu().numpy()
+        report = maybe_reinitialise(self.planes, means.cpu(), probs.cpu(), centres, scale=self.scale,
+                                    config=self.config.init)
+        if report["reinitialised"] and optimizer is not None:
+            optimizer.state.clear()  # old Adam moments belong to the previous estimate
+        if bool(self.planes.valid_gravity):
+            normals = surfel_normals_world(quats)
+            walls = estimate_wall_directions(normals.cpu(), probs.cpu(), self.planes.gravity.detach().cpu())
+            self.wall_directions = to_tensor(walls, normals)
+            report["wall_directions_deg"] = [round(float(a), 2) for a in walls.angles_deg]
+        if self.transform is not None and bool(self.planes.valid_gravity):
+            report["planes_original"] = planes_to_original(self.planes.to_estimate(), self.transform, self.scale).as_dict()
+        self.last_report = report
+        reasons = "; ".join(report["reasons"]) or "agrees"
+        CONSOLE.print(f"Plane indicators vs semantic Gaussians: {reasons}"
+                      + (" -> re-initialised" if report["reinitialised"] else ""))
+        return report
+
+    def loss_3d(self, means: Tensor, quats: Tensor, probs: Tensor) -> Optional[Tensor]:
+        normals = surfel_normals_world(quats)
+        terms = indicator_structure_loss_3d(self.planes, means, normals, probs.detach(), length_unit=self.scale)
+        if terms is None:
+            return None
+        total = terms["total"]
+        if self.config.wall_direction_weight > 0 and self.wall_directions is not None:
+            total = total + self.config.wall_direction_weight * wall_direction_loss(
+                normals, probs.detach(), self.wall_directions.to(normals))
+        return total
+
+    def loss_2d(self, world_to_camera_rotation: Tensor, depth_normals: Tensor, pixel_probs: Tensor) -> Optional[Tensor]:
+        if not bool(self.planes.valid_gravity):
+            return None
+        probs = pixel_probs.detach()
+        probs = probs / probs.sum(-1, keepdim=True).clamp_min(1e-6)
+        return structure_loss_2d(self.planes.gravity, world_to_camera_rotation, depth_normals, probs)["total"]
