@@ -20,9 +20,30 @@ from pathlib import Path
 # method name -> ns-train arguments (ablations are presets plus flags)
 METHODS = {
     "atlasgs": ["atlasgs"],
+    "atlasgs-no-2d": ["atlasgs", "--pipeline.model.structure.use-2d", "False"],
+    "atlasgs-no-structure": ["atlasgs", "--pipeline.model.structure.enabled", "False"],
     "atlasgs-no-priors": ["atlasgs", "--pipeline.model.losses.depth", "0", "--pipeline.model.losses.normal", "0"],
     "splatfacto": ["splatfacto"],
 }
+PAPER_STEPS = 40000
+# atlasgs start/stop steps of the paper's 40k schedule, scaled when a shorter schedule is benchmarked
+SCHEDULE = {
+    "--pipeline.model.growth.start-step": 1500, "--pipeline.model.growth.stop-step": 20000,
+    "--pipeline.model.losses.distortion-start": 3000, "--pipeline.model.losses.normal-consistency-start": 7000,
+    "--pipeline.model.structure.start-3d": 7000, "--pipeline.model.structure.start-2d": 20000,
+    "--pipeline.model.structure.reinit-every": 2000,
+}
+
+
+def scaled_schedule(steps: int) -> list:
+    factor = steps / PAPER_STEPS
+    args = []
+    for flag, value in SCHEDULE.items():
+        scaled = max(1, int(round(value * factor)))
+        if flag.endswith("reinit-every"):
+            scaled = max(scaled, 500)  # each check decodes every anchor and runs RANSAC (~1 s)
+        args += [flag, str(scaled)]
+    return args
 NO_EVAL = ["--vis", "tensorboard", "--steps-per-eval-image", "1000000", "--steps-per-eval-all-images", "1000000",
            "--steps-per-eval-batch", "0", "--steps-per-save", "1000000"]
 
@@ -49,7 +70,7 @@ def main() -> None:
         started = time.time()
         train_json = args.out / f"{name}.train.json"
         method_args = METHODS[name]
-        data_args = ["atlasgs-data"] if method_args[0] == "splatfacto" else []
+        data_args = ["atlasgs-data"] if method_args[0] == "splatfacto" else scaled_schedule(args.steps)
         cmd = [py, "-m", "atlasgs_ns.bench.train_and_measure", "--out", str(train_json), "--",
                *method_args, "--data", str(args.scene), "--max-num-iterations", str(args.steps),
                "--output-dir", str(args.runs / name), "--experiment-name", name, *NO_EVAL, *data_args]

@@ -7,7 +7,7 @@ set -o pipefail
 scene=${1:?scene}; steps=${2:-3000}; shift 2; methods=${*:-atlasgs splatfacto}
 source benchmarks/device/setup_env.sh 2>&1 | tail -2
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/gpu.txt
-[ -n "$SKIP_PARITY" ] || timeout 150 python3 benchmarks/rasterizer_parity.py 2>&1 | tee $OUT/parity.txt | tail -30
+[ -n "$SKIP_PARITY" ] || timeout 150 python3 benchmarks/rasterizer_parity.py ${PARITY_ARGS} 2>&1 | tee $OUT/parity.txt | tail -30
 mkdir -p /tmp/compare
 python3 benchmarks/compare_methods.py --scene $scene --steps $steps --methods $methods --out /tmp/compare 2>&1 | tail -20
 cp /tmp/compare/table.md /tmp/compare/results.json $OUT/ 2>/dev/null
