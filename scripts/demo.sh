@@ -13,13 +13,13 @@ if [ ! -f "$demo/scene/scene.json" ]; then
 fi
 atlasgs-check-data "$demo/scene"
 run="$demo/runs/scene/atlasgs-small/demo"
-if [ ! -f "$run/nerfstudio_models/.done" ]; then
+if [ ! -f "$run/demo_trained" ]; then
   rm -rf "$run"
   ns-train atlasgs-small --data "$demo/scene" --output-dir "$demo/runs" --timestamp demo --vis tensorboard \
     --max-num-iterations "${DEMO_STEPS:-600}"
-  touch "$run/nerfstudio_models/.done"
+  touch "$run/demo_trained"
 fi
 ns-eval --load-config "$run/config.yml" --output-path "$demo/eval.json"
-ns-export atlasgs-mesh --load-config "$run/config.yml" --output-dir "$demo/mesh" --voxel-size 0.02 --overwrite
+ns-export atlasgs-mesh --load-config "$run/config.yml" --output-dir "$demo/mesh" --voxel-size 0.02 --overwrite True
 atlasgs-eval-mesh --pred "$demo/mesh/mesh.ply" --scene "$demo/scene" --output "$demo/mesh_metrics.json" --overwrite
 echo "[demo] done: renders $demo/eval.json, mesh $demo/mesh/mesh.ply, mesh metrics $demo/mesh_metrics.json"

@@ -134,3 +134,36 @@ def test_export_through_the_real_executable_writes_a_metric_mesh(tiny_run):
     again = _run(args, cwd=root)
     assert again.returncode != 0 and "exists" in (again.stderr + again.stdout)
     assert read_mesh(out / "mesh.ply").num_faces == mesh.num_faces
+
+
+def test_semantic_iou_of_a_trained_run(tiny_run, tmp_path):
+    root, config_path, trainer = tiny_run
+    from atlasgs_ns.eval.semantic_iou import EvalSemanticsArgs, evaluate_run, main
+
+    scene = trainer.pipeline.datamanager.train_dataparser_outputs.metadata["scene_dir"]
+    gt = scene / "gt" / "semantics"
+    gt.mkdir(parents=True, exist_ok=True)
+    for f in (scene / "semantics").iterdir():  # the tiny scene's labels are exact, so they are the truth
+        (gt / f.name).write_bytes(f.read_bytes())
+    table = evaluate_run(EvalSemanticsArgs(load_config=config_path, scene=scene, split="train"))
+    assert table["pseudo_labels"]["mean"] == pytest.approx(100.0)
+    assert 50.0 < table["rendered"]["mean"] <= 100.0
+    assert all(table["rendered"][k] > 30.0 for k in ("wall", "floor"))
+    out = tmp_path / "iou.json"
+    assert main(["--load-config", str(config_path), "--scene", str(scene), "--split", "train", "--output", str(out)]) == 0
+    assert json.loads(out.read_text())["rendered"]["mean"] == pytest.approx(table["rendered"]["mean"], abs=1e-6)
+    assert main(["--load-config", str(config_path), "--scene", str(scene), "--output", str(out)]) == 2  # no overwrite
+
+
+def test_confusion_matrix_iou_values():
+    from atlasgs_ns.eval.semantic_iou import ConfusionMatrix
+
+    truth = np.array([[1, 1, 2, 2], [3, 3, 255, 0]])
+    pred = np.array([[1, 2, 2, 2], [3, 1, 0, 0]])
+    cm = ConfusionMatrix()
+    cm.add(truth, pred)
+    iou = cm.iou()
+    assert iou["wall"] == pytest.approx(100 / 3) and iou["floor"] == pytest.approx(200 / 3)
+    assert iou["ceiling"] == pytest.approx(50.0) and iou["mean"] == pytest.approx((100 / 3 + 200 / 3 + 50) / 3)
+    with pytest.raises(ValueError, match="shape"):
+        cm.add(truth, pred[:, :2])

@@ -3,7 +3,7 @@
 # Usage (on the GPU machine, repo root): bash benchmarks/device/smoke.sh SCENE STEPS
 set -o pipefail
 scene=${1:?scene}; steps=${2:-2000}
-source benchmarks/device/setup_env.sh 2>&1 | tail -2
+source benchmarks/device/setup_env.sh > /tmp/setup_env.log 2>&1; tail -2 /tmp/setup_env.log
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/gpu.txt
 python3 benchmarks/rasterizer_parity.py 2>&1 | tee $OUT/parity.txt | tail -40
 common="--vis tensorboard --steps-per-eval-image 1000000 --steps-per-eval-all-images 1000000 --steps-per-eval-batch 0 --output-dir /tmp/runs --max-num-iterations $steps"
