@@ -32,8 +32,9 @@ class ExportAtlasGSMesh:
     """Truncation distance in scene units; default 5 voxels."""
     depth_trunc: float = 8.0
     """Depth beyond this distance (scene units) is ignored."""
-    depth_output: Literal["depth", "depth_median"] = "depth"
-    """Which rendered depth to fuse (splatfacto only has 'depth')."""
+    depth_output: Literal["auto", "depth", "depth_median"] = "auto"
+    """Which rendered depth to fuse: 'auto' takes the median depth where the model renders one (atlasgs;
+    less pulled towards faint surfels in front than the blended depth) and 'depth' otherwise (splatfacto)."""
     min_accumulation: float = 0.5
     """Pixels with less accumulated opacity are not fused."""
     crop_box: Optional[Tuple[float, float, float, float, float, float]] = None

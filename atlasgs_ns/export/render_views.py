@@ -15,7 +15,7 @@ from nerfstudio.cameras.cameras import Cameras
 
 from atlasgs_ns.fusion.frames import DepthFrame
 
-DepthOutput = Literal["depth", "depth_median"]
+DepthOutput = Literal["auto", "depth", "depth_median"]
 
 
 def original_viewmat(camera_to_world_ns: torch.Tensor, transform: torch.Tensor, scale: float) -> np.ndarray:
@@ -61,9 +61,10 @@ def render_depth_frames(pipeline, depth_output: DepthOutput = "depth", min_accum
             camera = copy.deepcopy(camera)
             camera.rescale_output_resolution(1.0 / downscale)
         out = model.get_outputs_for_camera(camera.to(model.device))
-        if depth_output not in out:
-            raise KeyError(f"the model renders no '{depth_output}' (it has: {sorted(out)})")
-        depth = out[depth_output][..., 0].float()
+        key = ("depth_median" if "depth_median" in out else "depth") if depth_output == "auto" else depth_output
+        if key not in out:
+            raise KeyError(f"the model renders no '{key}' (it has: {sorted(out)})")
+        depth = out[key][..., 0].float()
         valid = out["accumulation"][..., 0] >= min_accumulation
         depth_m = torch.where(valid & torch.isfinite(depth), depth / scale, torch.zeros_like(depth))
         yield DepthFrame(
