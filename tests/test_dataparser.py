@@ -28,10 +28,15 @@ def _opengl_c2w_to_opencv_w2c(c2w: torch.Tensor) -> np.ndarray:
     return np.linalg.inv(m)
 
 
-@pytest.mark.parametrize("layout", [{}, {"text_model": True}, {"colmap_layout": True}])
-def test_poses_and_points_map_back_to_original_frame(make_tiny_scene, layout):
+@pytest.mark.parametrize(
+    "layout, orientation",
+    [({}, "up"), ({"text_model": True}, "up"), ({"colmap_layout": True}, "up"), ({}, "pca"), ({}, "vertical")],
+)
+def test_poses_and_points_map_back_to_original_frame(make_tiny_scene, layout, orientation):
     scene = make_tiny_scene(n_images=6, **layout)
-    outputs = _parse(scene)
+    outputs = _parse(scene, orientation_method=orientation)
+    if orientation == "pca":  # the camera centres' principal axes are not the world axes: a real rotation
+        assert not torch.allclose(outputs.dataparser_transform[:3, :3], torch.eye(3), atol=1e-3)
     sparse = scene / ("colmap/sparse/0" if layout.get("colmap_layout") else "sparse/0")
     rec = pycolmap.Reconstruction(str(sparse))
     by_stem = {Path(img.name).stem: img for img in rec.images.values()}

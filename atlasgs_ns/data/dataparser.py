@@ -87,9 +87,12 @@ class AtlasGSDataParser(DataParser):
             CONSOLE.print(f"[yellow]{len(unregistered)} image(s) in {scene / 'images'} are not in the COLMAP model and are ignored")
 
         c2w_opengl = torch.from_numpy(np.stack([_opencv_w2c_to_opengl_c2w(v.world_to_camera) for v in views])).float()
-        poses, transform = camera_utils.auto_orient_and_center_poses(
+        _, transform = camera_utils.auto_orient_and_center_poses(
             c2w_opengl, method=self.config.orientation_method, center_method=self.config.center_method
         )
+        # Apply the returned transform ourselves: nerfstudio 1.1.5's "pca" branch flips the wrong slice of
+        # its oriented poses (cameras 1 and 2 instead of rows 1:3), so its poses and transform disagree.
+        poses = transform @ c2w_opengl
         scale = 1.0
         if self.config.auto_scale_poses:
             scale = 1.0 / float(torch.max(torch.abs(poses[:, :3, 3])).clamp_min(1e-8))
