@@ -67,7 +67,7 @@ def test_refine_grows_where_gradients_are_large_and_prunes_faded_anchors():
     anchors = torch.tensor([[0.05, 0.05, 0.05], [1.05, 0.05, 0.05], [2.05, 0.05, 0.05]])
     params = init_anchor_params(anchors, voxel, 4, 4, offsets_per_anchor=2)
     optimizers = {name: torch.optim.Adam([p], lr=0.01) for name, p in params.items() if name != "anchors"}
-    config = GrowthConfig(grad_threshold=1e-3, min_opacity=0.005, levels=1, min_visible_fraction=0.5)
+    config = GrowthConfig(grad_threshold=1e-3, min_opacity=0.005, levels=1, min_visible_fraction=0.5, interval=8)
     stats = AnchorStatistics(3, k=2, device="cpu")
     slots = torch.arange(6)
     grads = torch.tensor([5e-3, 0.0, 0.0, 0.0, 0.0, 0.0])  # only slot 0 (anchor 0) is pushed
@@ -82,7 +82,7 @@ def test_refine_grows_where_gradients_are_large_and_prunes_faded_anchors():
     torch.testing.assert_close(new, torch.tensor([0.35, 0.05, 0.05]))  # voxel centre of the pushed surfel
     assert not torch.isclose(params["anchors"][:, 0], torch.tensor(2.05)).any()  # faded anchor removed
     torch.testing.assert_close(params["geometry_features"][-1], params["geometry_features"][0])  # inherits parent
-    assert stats.steps == 0 and stats.anchor_count.shape[0] == 3
+    assert stats.anchor_count.shape[0] == 3 and torch.all(stats.anchor_count == 0)  # all were judged
 
 
 def test_refine_never_grows_into_occupied_voxels():
@@ -91,8 +91,28 @@ def test_refine_never_grows_into_occupied_voxels():
     stats = AnchorStatistics(1, k=1, device="cpu")
     stats.accumulate(torch.tensor([0]), torch.tensor([1.0]), torch.tensor([True]), torch.tensor([0]), torch.tensor([0.5]))
     result = refine_anchors(params, {}, stats, torch.tensor([[0.06, 0.04, 0.02]]), voxel,
-                            GrowthConfig(grad_threshold=1e-3, levels=1), grow=True)
+                            GrowthConfig(grad_threshold=1e-3, levels=1, interval=1), grow=True)
     assert result["grown"] == 0 and result["anchors"] == 1
+    # the same push lands in a free voxel once the surfel has moved out of its anchor's voxel
+    stats.accumulate(torch.tensor([0]), torch.tensor([1.0]), torch.tensor([True]), torch.tensor([0]), torch.tensor([0.5]))
+    result = refine_anchors(params, {}, stats, torch.tensor([[0.16, 0.04, 0.02]]), voxel,
+                            GrowthConfig(grad_threshold=1e-3, levels=1, interval=1), grow=True)
+    assert result["grown"] == 1 and result["anchors"] == 2
+
+
+def test_statistics_of_rarely_seen_slots_accumulate_until_judged():
+    voxel = 0.1
+    params = init_anchor_params(torch.tensor([[0.05, 0.05, 0.05]]), voxel, 4, 4, offsets_per_anchor=1)
+    config = GrowthConfig(grad_threshold=1e-3, levels=1, interval=10, min_visible_fraction=0.4)  # 4 views needed
+    stats = AnchorStatistics(1, k=1, device="cpu")
+    far = torch.tensor([[0.35, 0.05, 0.05]])
+    for refinement in range(2):  # seen twice per interval: judged only at the second refinement
+        for _ in range(2):
+            stats.accumulate(torch.tensor([0]), torch.tensor([1.0]), torch.tensor([True]), torch.tensor([0]),
+                             torch.tensor([0.5]))
+        result = refine_anchors(params, {}, stats, far, voxel, config, grow=True)
+        assert result["grown"] == refinement
+    assert stats.slot_count.tolist() == [0.0, 0.0]
 
 
 def test_depth_loss_is_scale_and_shift_invariant():

@@ -31,8 +31,10 @@ class GrowthConfig:
     levels: int = 3
     level_size_factor: int = 4
     """Level i grows anchors on a grid of voxel * factor^(levels-1-i), with threshold * 2^i."""
-    min_visible_fraction: float = 0.5
-    """A slot or anchor is judged only if it was in view in at least this fraction of the interval's steps."""
+    min_visible_fraction: float = 0.4
+    """A slot or anchor is judged once it was in view in at least fraction * interval steps (Scaffold-GS:
+    0.8 * 0.5 of its check interval). Statistics of rows not yet judged keep accumulating across
+    refinements, so surfels seen from few views are judged too, just later."""
     max_anchors: int = 2_000_000
 
 
@@ -59,12 +61,33 @@ class AnchorStatistics:
         self.opacity_sum.index_add_(0, anchor_ids_in_view, anchor_max_opacity.clamp_min(0.0))
         self.steps += 1
 
+    @torch.no_grad()
+    def restart_judged(self, judged_slots: Tensor, judged_anchors: Tensor, keep: Tensor, grown: int) -> None:
+        """Zeroes judged rows, then follows the anchor edit: `grown` new anchors appended, rows `keep` kept."""
+        self.grad_sum[judged_slots] = 0.0
+        self.slot_count[judged_slots] = 0.0
+        self.anchor_count[judged_anchors] = 0.0
+        self.opacity_sum[judged_anchors] = 0.0
+
+        def edit(values: Tensor, per_anchor: int) -> Tensor:
+            rows = values.view(-1, per_anchor)
+            rows = torch.cat([rows, rows.new_zeros((grown, per_anchor))], 0)[keep]
+            return rows.reshape(-1)
+
+        self.grad_sum, self.slot_count = edit(self.grad_sum, self.k), edit(self.slot_count, self.k)
+        self.anchor_count, self.opacity_sum = edit(self.anchor_count, 1), edit(self.opacity_sum, 1)
+        self.steps = 0
+
+
+def min_visible_count(config: GrowthConfig) -> float:
+    return max(1.0, config.min_visible_fraction * config.interval)
+
 
 @torch.no_grad()
 def grow_candidates(params: nn.ParameterDict, stats: AnchorStatistics, surfel_positions: Float[Tensor, "AK 3"],
                     voxel_size: float, config: GrowthConfig) -> Tuple[Tensor, Tensor]:
     """New anchor positions [B,3] and the index of the anchor each grows from [B]."""
-    min_count = max(1.0, config.min_visible_fraction * stats.steps)
+    min_count = min_visible_count(config)
     mean_grad = stats.grad_sum / stats.slot_count.clamp_min(1.0)
     eligible = stats.slot_count >= min_count
     existing = params["anchors"].data
@@ -99,7 +122,7 @@ def _unique_first(keys: Tensor) -> Tuple[Tensor, Tensor]:
 @torch.no_grad()
 def prune_mask(stats: AnchorStatistics, config: GrowthConfig) -> Tensor:
     """[A] True for anchors to remove: seen often enough and all K opacities below the threshold."""
-    judged = stats.anchor_count >= max(1.0, config.min_visible_fraction * stats.steps)
+    judged = stats.anchor_count >= min_visible_count(config)
     mean_max_opacity = stats.opacity_sum / stats.anchor_count.clamp_min(1.0)
     return judged & (mean_max_opacity < config.min_opacity)
 
@@ -108,7 +131,12 @@ def prune_mask(stats: AnchorStatistics, config: GrowthConfig) -> Tensor:
 def refine_anchors(params: nn.ParameterDict, optimizers: Dict[str, torch.optim.Optimizer], stats: AnchorStatistics,
                    surfel_positions: Float[Tensor, "AK 3"], voxel_size: float, config: GrowthConfig,
                    grow: bool) -> Dict[str, int]:
-    """Grows (if `grow`) then prunes anchors in place; returns counts. Statistics are reset."""
+    """Grows (if `grow`) then prunes anchors in place; returns counts.
+
+    Statistics of the judged slots and anchors restart from zero; the others keep accumulating."""
+    min_count = min_visible_count(config)
+    judged_slots = stats.slot_count >= min_count
+    judged_anchors = stats.anchor_count >= min_count
     grown = 0
     if grow:
         positions, parents = grow_candidates(params, stats, surfel_positions, voxel_size, config)
@@ -127,5 +155,5 @@ def refine_anchors(params: nn.ParameterDict, optimizers: Dict[str, torch.optim.O
     pruned = int(remove.sum())
     if pruned:
         keep_rows(params, optimizers, ~remove)
-    stats.reset(params["anchors"].shape[0], params["anchors"].device)
+    stats.restart_judged(judged_slots, judged_anchors, keep=~remove, grown=grown)
     return {"grown": grown, "pruned": pruned, "anchors": int(params["anchors"].shape[0])}
