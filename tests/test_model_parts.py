@@ -166,3 +166,12 @@ def test_decode_surfels_shapes_and_frustum_selection():
     assert torch.all(surfels.opacities > 0) and torch.all(surfels.anchor_index == 0)
     assert surfels.semantic_logits.shape == (n, 4) and torch.all((surfels.colors >= 0) & (surfels.colors <= 1))
     assert torch.all(surfels.slot_index < 3)
+
+
+def test_initial_scaling_follows_neighbour_spacing_with_optional_cap():
+    anchors = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]])
+    free = init_anchor_params(anchors, 0.05, 4, 4, offsets_per_anchor=2)
+    capped = init_anchor_params(anchors, 0.05, 4, 4, offsets_per_anchor=2, max_scale_voxels=3.0)
+    spacing = (1.0 + 1.0 + 2**0.5) / 3.0  # mean distance to the 3 other corners of a unit square
+    torch.testing.assert_close(torch.exp(free["scaling"]), torch.full((4, 5), spacing))
+    torch.testing.assert_close(torch.exp(capped["scaling"]), torch.full((4, 5), 0.15))

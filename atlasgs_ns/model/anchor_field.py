@@ -41,15 +41,18 @@ def neighbour_spacing(points: Float[Tensor, "A 3"], k: int = 3) -> Float[Tensor,
 
 
 def init_anchor_params(anchors: Float[Tensor, "A 3"], voxel_size: float, feature_dim: int, semantic_dim: int,
-                       offsets_per_anchor: int, seed: int = 0) -> nn.ParameterDict:
+                       offsets_per_anchor: int, seed: int = 0, max_scale_voxels: float = 0.0) -> nn.ParameterDict:
     """Parameters of a fresh anchor set.
 
     Offsets start at zero. Scaling starts at the anchors' neighbour spacing (at least one voxel), as
     in Scaffold-GS, so that sparse anchors on textureless walls still cover the gaps between them.
+    `max_scale_voxels` > 0 caps that start at so many voxels.
     Features get small random values so the K surfels of different anchors are not all identical.
     """
     a = anchors.shape[0]
     spacing = neighbour_spacing(anchors).clamp_min(voxel_size)
+    if max_scale_voxels > 0:  # very sparse SfM (textureless walls) would otherwise start with metre-sized surfels
+        spacing = spacing.clamp_max(max_scale_voxels * voxel_size)
     log_scale = torch.log(spacing)[:, None].expand(a, 5).contiguous()
     generator = torch.Generator().manual_seed(seed)
     return nn.ParameterDict(

@@ -56,6 +56,8 @@ class AtlasGSModelConfig(ModelConfig):
     feature_dim: int = 32
     semantic_dim: int = 32
     mlp_width: int = 32
+    max_initial_scale_voxels: float = 0.0
+    """Cap the initial anchor scaling (neighbour spacing) at this many voxels; 0 = no cap (Scaffold-GS)."""
     growth: GrowthConfig = field(default_factory=GrowthConfig)
     losses: LossWeights = field(default_factory=LossWeights)
     structure: StructureConfig = field(default_factory=StructureConfig)
@@ -91,6 +93,7 @@ class AtlasGSModel(Model):
         self.anchor_params = init_anchor_params(
             anchors, self.voxel_size, self.config.feature_dim, self.config.semantic_dim,
             self.config.offsets_per_anchor, seed=self.config.seed,
+            max_scale_voxels=self.config.max_initial_scale_voxels,
         )
         torch.manual_seed(self.config.seed)
         self.decoders = SurfelDecoders(
