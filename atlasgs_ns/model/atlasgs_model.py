@@ -174,13 +174,14 @@ class AtlasGSModel(Model):
             detached_features=semantic_probs,
         )
         alpha = out.alpha
-        extra = {}
+        semantics = out.detached_features
         if self.training:
             self._last_pass = (surfels, out, selected)
             extra = {"surfel_means": surfels.means, "surfel_quats": surfels.quats,
                      "surfel_semantic_probs": semantic_probs, "world_to_camera_rotation": cam.viewmat[:3, :3]}
-        semantics = out.detached_features
-        normals_unit = F.normalize(out.normals, dim=-1)
+        else:  # display maps for the viewer and logged images; no training step needs them
+            extra = {"normals_rgb": F.normalize(out.normals, dim=-1) * 0.5 + 0.5,
+                     "semantics_colormap": semantic_colormap(semantics, alpha)}
         return {
             "rgb": out.features.clamp(0.0, 1.0),
             "depth": out.depth,
@@ -188,10 +189,8 @@ class AtlasGSModel(Model):
             "accumulation": alpha,
             "normals": out.normals,
             "depth_normals": out.normals_from_depth,
-            "normals_rgb": normals_unit * 0.5 + 0.5,
             "distortion": out.distortion,
             "semantics_probs": semantics,
-            "semantics_colormap": semantic_colormap(semantics, alpha),
             "background": background,
             **extra,
         }
