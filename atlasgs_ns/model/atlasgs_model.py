@@ -155,6 +155,10 @@ class AtlasGSModel(Model):
             return torch.rand(3, device=device) if self.training else torch.zeros(3, device=device)
         return torch.tensor(BACKGROUNDS[self.config.background_color], device=device)
 
+    def _distortion_active(self) -> bool:
+        w = self.config.losses
+        return w.distortion > 0 and self.step >= w.distortion_start
+
     def set_background(self, background_color: Tensor) -> None:
         self.background_override = background_color
 
@@ -171,7 +175,8 @@ class AtlasGSModel(Model):
         out = rasterize_surfels(
             surfels.means, surfels.quats, surfels.scales, surfels.opacities, surfels.colors, cam,
             near=self.config.near_plane, background=background, backend=self.config.rasterizer_backend,
-            detached_features=semantic_probs,
+            detached_features=semantic_probs, need_median=not self.training,
+            need_distortion=not self.training or self._distortion_active(),
         )
         alpha = out.alpha
         semantics = out.detached_features
@@ -273,7 +278,7 @@ class AtlasGSModel(Model):
             loss["semantic_loss"] = w.semantic * losses.semantic_loss(
                 outputs["semantics_probs"], labels=batch["semantics"], soft_labels=batch.get("semantics_probs")
             )
-        if w.distortion > 0 and self.step >= w.distortion_start:
+        if self._distortion_active() and outputs["distortion"] is not None:
             loss["distortion_loss"] = w.distortion * outputs["distortion"].mean()
         if w.normal_consistency > 0 and self.step >= w.normal_consistency_start:
             loss["normal_consistency_loss"] = w.normal_consistency * losses.normal_consistency_loss(
