@@ -1,4 +1,8 @@
-"""Full-image datamanager that moves every map of a batch (not only the image) to the model's device."""
+"""Full-image datamanager that moves every map of a batch (not only the image) to the model's device.
+
+With `cache_images="gpu"` (nerfstudio's default) the priors and labels are cached on the GPU once,
+next to the images, instead of being copied from pageable host memory at every step.
+"""
 
 from __future__ import annotations
 
@@ -29,6 +33,12 @@ class AtlasGSDatamanager(FullImageDatamanager[AtlasGSDataset]):
     @property
     def dataset_type(self) -> Type[AtlasGSDataset]:
         return AtlasGSDataset
+
+    def _load_images(self, split, cache_images_device):  # type: ignore[override]
+        cached = super()._load_images(split, cache_images_device=cache_images_device)
+        if cache_images_device == "gpu":
+            cached = [batch_to_device(batch, self.device) for batch in cached]
+        return cached
 
     def next_train(self, step: int) -> Tuple[Cameras, Dict]:
         camera, data = super().next_train(step)

@@ -26,6 +26,8 @@ class Surfels:
     """Index of each surfel's anchor in the full anchor set."""
     slot_index: Int[Tensor, "N"]
     """Flat index anchor * K + k of each surfel, for per-surfel statistics."""
+    decoded_anchor_ids: Int[Tensor, "V"]
+    """The anchors that were decoded (the selection), whether or not any of their surfels survived."""
 
 
 def neighbour_spacing(points: Float[Tensor, "A 3"], k: int = 3) -> Float[Tensor, "A"]:
@@ -118,4 +120,5 @@ def decode_surfels(params: nn.ParameterDict, decoders: SurfelDecoders, camera_ce
         semantic_logits=attrs.semantic_logits[keep],
         anchor_index=anchor_ids[:, None].expand(-1, k)[keep],
         slot_index=slot[keep],
+        decoded_anchor_ids=anchor_ids,
     )

@@ -54,9 +54,9 @@ class AnchorStatistics:
     def accumulate(self, slot_index: Int[Tensor, "N"], grad_norm: Float[Tensor, "N"], visible: Tensor,
                    anchor_ids_in_view: Int[Tensor, "V"], anchor_max_opacity: Float[Tensor, "V"]) -> None:
         """One training step's statistics. `visible` [N] marks surfels that reached the image."""
-        slots = slot_index[visible]
-        self.grad_sum.index_add_(0, slots, grad_norm[visible])
-        self.slot_count.index_add_(0, slots, torch.ones_like(grad_norm[visible]))
+        seen = visible.to(grad_norm.dtype)  # a weight, not a boolean index: no wait for the GPU
+        self.grad_sum.index_add_(0, slot_index, grad_norm * seen)
+        self.slot_count.index_add_(0, slot_index, seen)
         self.anchor_count.index_add_(0, anchor_ids_in_view, torch.ones_like(anchor_max_opacity))
         self.opacity_sum.index_add_(0, anchor_ids_in_view, anchor_max_opacity.clamp_min(0.0))
         self.steps += 1

@@ -224,7 +224,7 @@ class AtlasGSModel(Model):
         if grad is not None:
             scale = grad.new_tensor([out.alpha.shape[1] / 2.0, out.alpha.shape[0] / 2.0])
             grad_norm = (grad * scale).norm(dim=-1)  # NDC units, as the 2e-4 threshold of Scaffold-GS expects
-            anchor_ids = torch.nonzero(selected).squeeze(-1)
+            anchor_ids = surfels.decoded_anchor_ids
             max_opacity = torch.full((self.num_anchors,), -1.0, device=device)
             max_opacity.scatter_reduce_(0, surfels.anchor_index, surfels.opacities.detach(), reduce="amax")
             self.stats.accumulate(surfels.slot_index, grad_norm, out.visible, anchor_ids, max_opacity[anchor_ids])

@@ -17,17 +17,31 @@ def photometric_loss(pred: Float[Tensor, "H W 3"], gt: Float[Tensor, "H W 3"], s
     return (1.0 - ssim_lambda) * l1 + ssim_lambda * (1.0 - ssim)
 
 
-def fit_scale_shift(source: Float[Tensor, "M"], target: Float[Tensor, "M"]) -> tuple[Tensor, Tensor]:
-    """Least-squares a, b minimising ||a * source + b - target||^2 (closed form, no gradient)."""
+def fit_scale_shift(
+    source: Float[Tensor, "M"], target: Float[Tensor, "M"], weights: Optional[Float[Tensor, "M"]] = None
+) -> tuple[Tensor, Tensor]:
+    """Least-squares a, b minimising sum w (a * source + b - target)^2 (closed form, no gradient).
+
+    Written with weighted sums and torch.where, never boolean indexing or Python branches on tensor
+    values, so it never waits for the GPU. Degenerate inputs (fewer than 2 samples, constant source)
+    give a = 0, b = weighted mean of the target.
+    """
     source, target = source.detach().double(), target.detach().double()
-    n = source.numel()
-    s_mean, t_mean = source.mean(), target.mean()
-    var = ((source - s_mean) ** 2).sum()
-    if n < 2 or var <= 1e-12:
-        return source.new_tensor(0.0).float(), (t_mean - 0.0).float()
-    a = ((source - s_mean) * (target - t_mean)).sum() / var
+    w = torch.ones_like(source) if weights is None else weights.detach().double()
+    n = w.sum()
+    n_safe = n.clamp_min(1e-12)
+    s_mean, t_mean = (w * source).sum() / n_safe, (w * target).sum() / n_safe
+    var = (w * (source - s_mean) ** 2).sum()
+    ok = (n >= 2) & (var > 1e-12)
+    a = torch.where(ok, (w * (source - s_mean) * (target - t_mean)).sum() / var.clamp_min(1e-12), torch.zeros_like(var))
     b = t_mean - a * s_mean
     return a.float(), b.float()
+
+
+def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    """Mean of values where mask, 0 where mask is empty (no host synchronisation)."""
+    picked = torch.where(mask, values, torch.zeros_like(values))
+    return picked.sum() / mask.sum().clamp_min(1).to(values.dtype)
 
 
 def mono_depth_loss(
@@ -36,24 +50,28 @@ def mono_depth_loss(
     prior_valid: Bool[Tensor, "H W 1"],
     render_valid: Bool[Tensor, "H W 1"],
     prior_kind: str = "depth",
+    min_pixels: int = 16,
 ) -> Tensor:
     """Scale-and-shift invariant depth loss against an affine-invariant prior.
 
     The prior is aligned to the render (not the render to the prior, as the paper writes it): the
     residual is then in the render's own units whatever the prior's arbitrary scale, so one weight
     works for every image. For "disparity" priors the alignment is done in inverse depth.
+    Zero when fewer than `min_pixels` pixels are valid in both.
     """
     mask = (prior_valid & render_valid).reshape(-1)
-    if mask.sum() < 16:
-        return rendered_depth.sum() * 0.0
-    d = rendered_depth.reshape(-1)[mask]
-    p = prior.reshape(-1)[mask]
+    m = mask.to(rendered_depth.dtype)
+    d = rendered_depth.reshape(-1)
+    p = prior.reshape(-1).to(d.dtype)
+    p = torch.where(mask, p, torch.zeros_like(p))  # priors may hold NaN where invalid
     if prior_kind == "disparity":
         d = 1.0 / d.clamp_min(1e-6)
-    a, b = fit_scale_shift(p, d)
+    d = torch.where(mask, d, torch.zeros_like(d))  # invalid pixels must not reach the sums (1/0 there)
+    a, b = fit_scale_shift(p, d, m)
     residual = d - (a * p + b)
-    scale = d.detach().abs().mean().clamp_min(1e-6)  # relative error, so disparity and depth weigh alike
-    return (residual / scale).pow(2).mean()
+    scale = _masked_mean(d.detach().abs(), mask).clamp_min(1e-6)  # relative error: disparity and depth alike
+    loss = _masked_mean((residual / scale).pow(2), mask)
+    return torch.where(m.sum() >= min_pixels, loss, torch.zeros_like(loss))
 
 
 def normal_prior_loss(
@@ -62,15 +80,15 @@ def normal_prior_loss(
     prior: Float[Tensor, "H W 3"],
     prior_valid: Bool[Tensor, "H W 1"],
     render_valid: Bool[Tensor, "H W 1"],
+    min_pixels: int = 16,
 ) -> Tensor:
     """(1 - N . N_prior) + (1 - N_d . N_prior), all in the OpenCV camera frame (paper eq. 7)."""
     mask = (prior_valid & render_valid)[..., 0]
-    if mask.sum() < 16:
-        return normals.sum() * 0.0
-    n = F.normalize(normals[mask], dim=-1)
-    nd = F.normalize(depth_normals[mask], dim=-1)
-    p = prior[mask]
-    return (1.0 - (n * p).sum(-1)).mean() + (1.0 - (nd * p).sum(-1)).mean()
+    prior = torch.where(mask[..., None], prior, torch.zeros_like(prior))
+    n = F.normalize(normals, dim=-1)
+    nd = F.normalize(depth_normals, dim=-1)
+    loss = _masked_mean(1.0 - (n * prior).sum(-1), mask) + _masked_mean(1.0 - (nd * prior).sum(-1), mask)
+    return torch.where(mask.sum() >= min_pixels, loss, torch.zeros_like(loss))
 
 
 def normal_consistency_loss(
@@ -79,10 +97,8 @@ def normal_consistency_loss(
     """2DGS normal consistency: rendered normals agree with normals of the rendered depth."""
     n = F.normalize(normals, dim=-1)
     valid = depth_normals.norm(dim=-1) > 0.5
-    if valid.sum() == 0:
-        return normals.sum() * 0.0
     cos = (n * depth_normals).sum(-1)
-    return ((1.0 - cos) * alpha[..., 0].detach())[valid].mean()
+    return _masked_mean((1.0 - cos) * alpha[..., 0].detach(), valid)
 
 
 def semantic_loss(
@@ -101,11 +117,9 @@ def semantic_loss(
     log_p = torch.log(probs)
     if soft_labels is not None:
         valid = soft_labels.sum(-1) > 0
-        if valid.sum() == 0:
-            return rendered_probs.sum() * 0.0
-        return -(soft_labels[valid] * log_p[valid]).sum(-1).mean()
+        return _masked_mean(-(soft_labels * log_p).sum(-1), valid)
     assert labels is not None
+    labels = labels.reshape(log_p.shape[:-1]).long()
     valid = labels != ignore_label
-    if valid.sum() == 0:
-        return rendered_probs.sum() * 0.0
-    return F.nll_loss(log_p[valid], labels[valid].long())
+    picked = torch.gather(log_p, -1, torch.where(valid, labels, torch.zeros_like(labels))[..., None])[..., 0]
+    return _masked_mean(-picked, valid)
