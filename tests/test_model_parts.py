@@ -153,6 +153,50 @@ def test_semantic_loss_prefers_correct_labels():
     assert losses.semantic_loss(right, soft_labels=right) < 0.01
 
 
+def _reference_depth_loss(depth, prior, mask, kind):
+    """The straightforward boolean-indexing form the sync-free loss must equal."""
+    d, p = depth.reshape(-1)[mask.reshape(-1)].double(), prior.reshape(-1)[mask.reshape(-1)].double()
+    if kind == "disparity":
+        d = 1.0 / d.clamp_min(1e-6)
+    a = ((p - p.mean()) * (d - d.mean())).sum() / ((p - p.mean()) ** 2).sum()
+    b = d.mean() - a * p.mean()
+    return (((d - (a * p + b)) / d.abs().mean()) ** 2).mean()
+
+
+@pytest.mark.parametrize("kind", ["depth", "disparity"])
+def test_masked_losses_equal_the_indexing_forms_and_ignore_invalid_values(kind):
+    g = torch.Generator().manual_seed(3)
+    depth = 1.0 + torch.rand(24, 20, 1, generator=g, dtype=torch.float64)
+    prior = 2.0 * depth + 0.1 * torch.rand(24, 20, 1, generator=g, dtype=torch.float64)
+    prior_valid = torch.rand(24, 20, 1, generator=g) > 0.3
+    render_valid = torch.rand(24, 20, 1, generator=g) > 0.2
+    prior_with_nan = torch.where(prior_valid, prior, torch.full_like(prior, float("nan")))
+    depth_with_zeros = torch.where(render_valid, depth, torch.zeros_like(depth)).requires_grad_(True)
+    loss = losses.mono_depth_loss(depth_with_zeros, prior_with_nan, prior_valid, render_valid, prior_kind=kind)
+    expected = _reference_depth_loss(depth, prior, prior_valid & render_valid, kind)
+    assert float(loss) == pytest.approx(float(expected), rel=1e-6)
+    loss.backward()
+    assert torch.isfinite(depth_with_zeros.grad).all()
+    assert depth_with_zeros.grad[~(prior_valid & render_valid)].abs().max() == 0
+    few = torch.zeros_like(prior_valid)
+    few.view(-1)[:15] = True
+    assert float(losses.mono_depth_loss(depth, prior, few, few)) == 0.0
+
+    n = torch.nn.functional.normalize(torch.randn(24, 20, 3, generator=g, dtype=torch.float64), dim=-1)
+    normal_prior = torch.nn.functional.normalize(torch.randn(24, 20, 3, generator=g, dtype=torch.float64), dim=-1)
+    m = (prior_valid & render_valid)[..., 0]
+    expected_normal = (1 - (n[m] * normal_prior[m]).sum(-1)).mean() * 2
+    prior_nan = torch.where(m[..., None], normal_prior, torch.full_like(normal_prior, float("nan")))
+    got = losses.normal_prior_loss(n, n, prior_nan, prior_valid, render_valid)
+    assert float(got) == pytest.approx(float(expected_normal), rel=1e-9)
+
+    labels = torch.randint(0, 4, (24, 20), generator=g)
+    labels[~m] = 255
+    probs = torch.softmax(torch.randn(24, 20, 4, generator=g, dtype=torch.float64), -1)
+    ref = -torch.log((probs[m] + 1e-4) / (1 + 4e-4)).gather(-1, labels[m][:, None])[:, 0].mean()
+    assert float(losses.semantic_loss(probs, labels)) == pytest.approx(float(ref), rel=1e-9)
+
+
 def test_decode_surfels_shapes_and_frustum_selection():
     anchors = torch.tensor([[0.0, 0.0, 2.0], [0.0, 0.0, -2.0], [10.0, 0.0, 2.0]])
     viewmat, K = torch.eye(4), torch.tensor([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
