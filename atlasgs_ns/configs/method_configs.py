@@ -5,13 +5,12 @@ from __future__ import annotations
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
-from nerfstudio.engine.trainer import TrainerConfig
-from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
 from atlasgs_ns.configs.presets import apply_overrides, load_preset
 from atlasgs_ns.data.datamanager import AtlasGSDatamanagerConfig
 from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
+from atlasgs_ns.engine.trainer import AtlasGSPipelineConfig, AtlasGSTrainerConfig
 from atlasgs_ns.model.atlasgs_model import AtlasGSModelConfig
 
 
@@ -35,7 +34,7 @@ def optimizers(max_steps: int) -> dict:
     }
 
 
-def build_trainer_config(method_name: str, scene_kind: str) -> TrainerConfig:
+def build_trainer_config(method_name: str, scene_kind: str) -> AtlasGSTrainerConfig:
     preset = load_preset(method_name)
     steps = int(preset["max_num_iterations"])
     model = apply_overrides(AtlasGSModelConfig(), preset.get("model", {}), "model")
@@ -43,7 +42,7 @@ def build_trainer_config(method_name: str, scene_kind: str) -> TrainerConfig:
     machine = MachineConfig()
     if "machine_device_type" in preset:
         machine.device_type = preset["machine_device_type"]
-    config = TrainerConfig(
+    config = AtlasGSTrainerConfig(
         method_name=method_name,
         max_num_iterations=steps,
         steps_per_save=int(preset.get("steps_per_save", 2000)),
@@ -52,7 +51,7 @@ def build_trainer_config(method_name: str, scene_kind: str) -> TrainerConfig:
         steps_per_eval_all_images=int(preset.get("steps_per_eval_all_images", steps)),
         mixed_precision=False,
         machine=machine,
-        pipeline=VanillaPipelineConfig(
+        pipeline=AtlasGSPipelineConfig(
             datamanager=AtlasGSDatamanagerConfig(dataparser=dataparser),
             model=model,
         ),

@@ -13,6 +13,7 @@ import torch
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager, FullImageDatamanagerConfig
 
+from atlasgs_ns import distributed
 from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
 from atlasgs_ns.data.dataset import AtlasGSDataset
 
@@ -33,6 +34,15 @@ class AtlasGSDatamanager(FullImageDatamanager[AtlasGSDataset]):
     @property
     def dataset_type(self) -> Type[AtlasGSDataset]:
         return AtlasGSDataset
+
+    def sample_train_cameras(self):
+        """nerfstudio's order (a fixed seed, the same on every rank); with several ranks each takes every
+        world_size-th view of it, so ranks render different views at every step and share each epoch."""
+        indices = super().sample_train_cameras()
+        world = distributed.world_size()
+        if world == 1 or len(indices) < world:
+            return indices
+        return indices[distributed.rank() :: world]
 
     def _load_images(self, split, cache_images_device):  # type: ignore[override]
         cached = super()._load_images(split, cache_images_device=cache_images_device)

@@ -15,6 +15,7 @@ from nerfstudio.models.base_model import Model, ModelConfig
 from pytorch_msssim import SSIM
 from torch import Tensor, nn
 
+from atlasgs_ns import distributed
 from atlasgs_ns.model import losses
 from atlasgs_ns.model.anchor_field import decode_surfels, frustum_anchor_mask, init_anchor_params
 from atlasgs_ns.model.anchor_growth import AnchorStatistics, GrowthConfig, refine_anchors
@@ -232,8 +233,12 @@ class AtlasGSModel(Model):
             params = self.anchor_params
             scaling = torch.exp(params["scaling"][:, :3])
             positions = (params["anchors"][:, None, :] + params["offsets"] * scaling[:, None, :]).reshape(-1, 3)
+            stats = self.stats
+            distributed.sum_over_ranks_([stats.grad_sum, stats.slot_count, stats.anchor_count, stats.opacity_sum])
             result = refine_anchors(params, self.optimizers, self.stats, positions, self.voxel_size,
                                     growth, grow=step < growth.stop_step)
+            distributed.check_same_shapes(list(params.items()), f"anchor refinement at step {step}")
+            distributed.broadcast_(list(params.values()))
             self.refine_totals["grown"] += result["grown"]
             self.refine_totals["pruned"] += result["pruned"]
             self.refine_totals["refinements"] += 1
@@ -244,7 +249,13 @@ class AtlasGSModel(Model):
         centre = self.anchor_params["anchors"].mean(0)
         surfels = decode_surfels(self.anchor_params, self.decoders, centre)
         probs = torch.softmax(surfels.semantic_logits, dim=-1)
-        self.structure.reinitialise(surfels.means, surfels.quats, probs, self.optimizers.get("plane_indicators"))
+        optimizer = self.optimizers.get("plane_indicators")
+        report = self.structure.reinitialise(surfels.means, surfels.quats, probs, optimizer)
+        if distributed.world_size() > 1:  # rank 0's estimate wins (RANSAC may differ between ranks)
+            planes = self.structure.planes
+            distributed.broadcast_(list(planes.parameters()) + list(planes.buffers()))
+            if distributed.any_rank(bool(report.get("reinitialised"))) and optimizer is not None:
+                optimizer.state.clear()
 
     # ---------------------------------------------------------------------------------------- losses
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:

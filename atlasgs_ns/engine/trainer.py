@@ -1,0 +1,53 @@
+"""nerfstudio Trainer and pipeline for atlasgs that train data-parallel without DistributedDataParallel.
+
+nerfstudio launches `--machine.num-devices N` as N processes (one per GPU) and builds this trainer in
+each; atlasgs_ns.distributed says why DDP cannot follow a growing anchor set and what is done instead.
+In one process both classes behave exactly like nerfstudio's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Type
+
+from nerfstudio.engine.trainer import Trainer, TrainerConfig
+from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
+
+from atlasgs_ns import distributed
+
+
+@dataclass
+class AtlasGSPipelineConfig(VanillaPipelineConfig):
+    _target: Type = field(default_factory=lambda: AtlasGSPipeline)
+
+
+class AtlasGSPipeline(VanillaPipeline):
+    """VanillaPipeline without the DDP wrapper (gradients are averaged by AtlasGSTrainer instead)."""
+
+    def __init__(self, config, device, test_mode="val", world_size: int = 1, local_rank: int = 0, grad_scaler=None):
+        super().__init__(config, device, test_mode=test_mode, world_size=1, local_rank=local_rank,
+                         grad_scaler=grad_scaler)
+        self.world_size = world_size
+
+
+@dataclass
+class AtlasGSTrainerConfig(TrainerConfig):
+    _target: Type = field(default_factory=lambda: AtlasGSTrainer)
+
+
+class AtlasGSTrainer(Trainer):
+    def setup(self, test_mode: Literal["test", "val", "inference"] = "val") -> None:
+        super().setup(test_mode=test_mode)
+        if distributed.world_size() == 1:
+            return
+        model = self.pipeline.model
+        named = list(model.named_parameters())
+        distributed.check_same_shapes(named, "atlasgs start (after checkpoint loading)")
+        distributed.broadcast_([p for _, p in named])
+        step_some = self.optimizers.optimizer_scaler_step_some
+
+        def averaged_step(grad_scaler, param_groups):
+            distributed.average_gradients(model.parameters())
+            return step_some(grad_scaler, param_groups)
+
+        self.optimizers.optimizer_scaler_step_some = averaged_step
