@@ -42,13 +42,13 @@ def random_scene(n: int, width: int, height: int, seed: int, device) -> dict:
     return {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in scene.items()}
 
 
-def render(scene: dict, backend: str, weights: dict | None):
+def render(scene: dict, backend: str, weights: dict | None, **options):
     leaves = {k: scene[k].detach().clone().requires_grad_(True) for k in INPUTS}
     cam = SurfelCamera(scene["viewmat"], scene["K"], scene["width"], scene["height"])
     out = rasterize_surfels(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],
                             leaves["features"], cam, detached_features=leaves["detached_features"],
                             background=torch.full((leaves["features"].shape[1],), 0.3, device=scene["means"].device),
-                            backend=backend)
+                            backend=backend, **options)
     maps = {k: getattr(out, k).float() for k in OUTPUTS}
     if weights is None:
         g = torch.Generator(device="cpu").manual_seed(0)
@@ -60,9 +60,11 @@ def render(scene: dict, backend: str, weights: dict | None):
     return {k: v.detach() for k, v in maps.items()}, grads, out.radii.detach(), weights
 
 
-def compare(name: str, scene: dict, rows: list) -> bool:
+def compare(name: str, scene: dict, rows: list, detached_mode: str = "separate") -> bool:
     ref, gref, rref, w = render(scene, "torch", None)
-    got, ggot, rgot, _ = render(scene, "gsplat", w)
+    got, ggot, rgot, _ = render(scene, "gsplat", w, detached_mode=detached_mode)
+    if detached_mode != "separate":
+        name = f"{name} [{detached_mode}]"
     ok = True
     radii_eq = (rref == rgot).float().mean().item()
     rows.append((name, "radii (fraction equal)", f"{radii_eq:.6f}", "", "ok" if radii_eq == 1.0 else "FAIL"))
@@ -103,6 +105,7 @@ def main() -> int:
     rows, ok = [], True
     for name, scene in cases:
         ok &= compare(name, scene, rows)
+    ok &= compare(cases[-1][0], cases[-1][1], rows, detached_mode="merged")
     print(f"device: {torch.cuda.get_device_name(0)}; torch backend float32 on the same device as reference")
     print("| scene | quantity | rel. L2 error / grad cosine | frac. pixels off >1e-3*max | status |")
     print("|---|---|---|---|---|")

@@ -27,6 +27,7 @@ from atlasgs_ns.model.structure import StructureConfig, StructureTerms, build_pl
 from atlasgs_ns.model.visualise import semantic_colormap
 from atlasgs_ns.model.voxel_grid import unique_voxel_centres
 from atlasgs_ns.render import rasterize_surfels
+from atlasgs_ns.render.interface import resolve_backend
 
 
 @dataclass
@@ -64,6 +65,8 @@ class AtlasGSModelConfig(ModelConfig):
     structure: StructureConfig = field(default_factory=StructureConfig)
     rasterizer_backend: Literal["auto", "gsplat", "torch"] = "auto"
     """'auto' follows the device: gsplat on CUDA, the bundled pure-torch rasterizer elsewhere."""
+    semantic_pass: Literal["separate", "merged"] = "separate"
+    """gsplat only: "merged" carries the semantic gradient in the main pass (one backward instead of two)."""
     near_plane: float = 0.01
     background_color: Literal["black", "white", "random"] = "random"
     frustum_margin: float = 0.15
@@ -156,6 +159,11 @@ class AtlasGSModel(Model):
             return torch.rand(3, device=device) if self.training else torch.zeros(3, device=device)
         return torch.tensor(BACKGROUNDS[self.config.background_color], device=device)
 
+    def _backend_options(self) -> Dict[str, str]:
+        if resolve_backend(self.config.rasterizer_backend, self.device) == "gsplat":
+            return {"detached_mode": self.config.semantic_pass}
+        return {}
+
     def _distortion_active(self) -> bool:
         w = self.config.losses
         return w.distortion > 0 and self.step >= w.distortion_start
@@ -177,7 +185,7 @@ class AtlasGSModel(Model):
             surfels.means, surfels.quats, surfels.scales, surfels.opacities, surfels.colors, cam,
             near=self.config.near_plane, background=background, backend=self.config.rasterizer_backend,
             detached_features=semantic_probs, need_median=not self.training,
-            need_distortion=not self.training or self._distortion_active(),
+            need_distortion=not self.training or self._distortion_active(), **self._backend_options(),
         )
         alpha = out.alpha
         semantics = out.detached_features

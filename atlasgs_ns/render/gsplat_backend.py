@@ -10,6 +10,9 @@ We call the low-level kernels rather than `rasterization_2dgs`, which sidesteps 
   inverse-depth plane r_i (1/z_i(P) = r_i . P, exact for planar splats) as 3 extra channels and
   turn it into intersection depth per pixel (interface.finish_render); the median surfel's id
   comes from a second, forward-only 1-channel pass, and its intersection depth is evaluated in torch.
+- detached features (semantics) cost a second kernel call; `detached_mode="merged"` moves their gradient
+  into the main pass as zero-valued channels (x - x.detach()) and keeps only a forward-only call for the
+  values, saving the second backward.
 - densification gradient: our own zero perturbation of the ray transform (projection.perturb_centre),
   not gsplat's racy `gradient_2dgs` buffer.
 Everything runs in float32 (gsplat's kernels are float32 only); float64 inputs are cast.
@@ -71,6 +74,7 @@ def rasterize_gsplat(
     need_distortion: bool = True,
     need_median: bool = True,
     radius_clip: float = 0.0,
+    detached_mode: str = "separate",
 ) -> RawRender:
     from gsplat.cuda._wrapper import (
         fully_fused_projection_2dgs,
@@ -108,7 +112,16 @@ def rasterize_gsplat(
             dummy, width, height, TILE_SIZE, offsets, flatten_ids, distloss=distloss,
         )
 
-    colors = pack_channels(torch.cat([features, inv_depth], dim=-1), depths[0])
+    if detached_mode not in ("separate", "merged"):
+        raise ValueError(f"gsplat backend: detached_mode must be 'separate' or 'merged', got {detached_mode!r}")
+    merged = detached_features is not None and detached_mode == "merged" and torch.is_grad_enabled()
+    det = None if detached_features is None else detached_features.to(f32)
+    main = [features, inv_depth]
+    if merged:
+        # Channels of value exactly 0 whose gradient is w_i * dL/dC: the detached-weight gradient of the
+        # semantics, riding on the main pass's backward; with zero values they add nothing to the geometry.
+        main.append(det - det.detach())
+    colors = pack_channels(torch.cat(main, dim=-1), depths[0])
     render, alpha, render_normals, distort, _ = run(colors, True, need_distortion)
     render, alpha, render_normals = render[0], alpha[0], render_normals[0]
 
@@ -122,8 +135,11 @@ def rasterize_gsplat(
         median_ids = ids_from_median_channel(median[0])
 
     detached = None
-    if detached_features is not None:
-        det = detached_features.to(f32)
+    if det is not None and merged:
+        with torch.no_grad():
+            values = run(pack_channels(det.detach()), False, False)[0][0, ..., : det.shape[1]]
+        detached = values + render[..., C + 3 : C + 3 + det.shape[1]]
+    elif det is not None:
         detached = run(pack_channels(det), False, False)[0][0, ..., : det.shape[1]]
 
     return RawRender(

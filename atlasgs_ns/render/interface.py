@@ -142,7 +142,8 @@ def rasterize_surfels(
             (they come back as None / None / zeros). On gsplat, the median needs a second
             forward-only pass and distortion is free; on torch distortion costs a little.
         backend_options: torch: chunk (surfels per tile and step, default 64), radius_clip;
-            gsplat: radius_clip.
+            gsplat: radius_clip, detached_mode ("separate" or "merged": detached-feature gradients
+            carried by the main pass, one backward instead of two; same values and gradients).
 
     Output semantics (frames, orientation, normalisation) are documented on SurfelRenderOutput.
     """
