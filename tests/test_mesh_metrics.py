@@ -88,6 +88,15 @@ def test_holes_hurt_completeness_not_accuracy(room):
     assert abs(holed["Acc"] - full["Acc"]) < 0.1, (full, holed)
     assert holed["Comp"] > full["Comp"] + 1.0, (full, holed)
     assert holed["Recall"] < full["Recall"] - 3.0 and holed["Prec"] > 99.9, (full, holed)
+    # the per-point histograms show the hole: completeness mass moves past 5 cm, accuracy's does not
+    def beyond(hist, cm):
+        return sum(f for e, f in zip(hist["edges_cm"], hist["fraction"]) if e >= cm)
+
+    for m in (full, holed):
+        assert sum(m["accuracy_histogram"]["fraction"]) == pytest.approx(1.0, abs=1e-5)
+        assert sum(m["completeness_histogram"]["fraction"]) == pytest.approx(1.0, abs=1e-5)
+    assert beyond(holed["completeness_histogram"], 5.0) > beyond(full["completeness_histogram"], 5.0) + 0.03
+    assert beyond(holed["accuracy_histogram"], 5.0) < 1e-3
 
 
 def test_shift_along_the_normal(floor):

@@ -109,7 +109,22 @@ def evaluate_mesh(
         "n_gt_points": int(len(gt_pts)),
         "render_backend": render_backend,
         "nn_backend": nn,
+        "accuracy_histogram": distance_histogram(d_pred),
+        "completeness_histogram": distance_histogram(d_gt),
     }
+
+
+HISTOGRAM_EDGES_CM = (0.0, 1.0, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 20.0, 30.0, 50.0, 100.0, float("inf"))
+
+
+def distance_histogram(distances_m) -> dict:
+    """Fraction of points per distance bin (cm): the per-point error distribution behind Acc / Comp."""
+    import numpy as np
+
+    d_cm = 100.0 * np.asarray(distances_m, dtype=np.float64)
+    counts, _ = np.histogram(d_cm, bins=np.array(HISTOGRAM_EDGES_CM))
+    return {"edges_cm": [e if np.isfinite(e) else None for e in HISTOGRAM_EDGES_CM],
+            "fraction": (counts / max(len(d_cm), 1)).round(6).tolist()}
 
 
 def format_metrics_table(metrics: dict) -> str:
