@@ -46,6 +46,9 @@ class LossWeights:
     distortion_start: int = 3000
     normal_consistency: float = 0.05
     normal_consistency_start: int = 7000
+    compile: bool = False
+    """torch.compile each image-space loss (fixed image sizes: compiled once each, ~1000 small kernel
+    launches per step fused into a few). Costs compile time at the first steps; needs a C++/Triton toolchain."""
 
 
 @dataclass
@@ -107,6 +110,7 @@ class AtlasGSModel(Model):
         self.planes = build_plane_indicators(metadata, self.config.scene_kind, self.config.structure)
         self.structure = StructureTerms(self.planes, self.config.structure, metadata)
         self.ssim = SSIM(data_range=1.0, size_average=True, channel=3)
+        self.loss_fns = losses.loss_functions(compiled=self.config.losses.compile)
         self.image_metrics = ImageMetrics()
         self.stats = AnchorStatistics(anchors.shape[0], self.config.offsets_per_anchor, "cpu")
         self.step = 0
@@ -282,25 +286,25 @@ class AtlasGSModel(Model):
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
         w = self.config.losses
         gt = self._gt_rgb(batch, outputs["background"])
-        loss = {"rgb_loss": losses.photometric_loss(outputs["rgb"], gt, self.ssim, w.ssim_lambda)}
+        loss = {"rgb_loss": self.loss_fns.photometric_loss(outputs["rgb"], gt, self.ssim, w.ssim_lambda)}
         render_valid = outputs["accumulation"].detach() > 0.5
         if "mono_depth" in batch and w.depth > 0 and self.step >= w.depth_start:
-            loss["depth_loss"] = w.depth * losses.mono_depth_loss(
+            loss["depth_loss"] = w.depth * self.loss_fns.mono_depth_loss(
                 outputs["depth"], batch["mono_depth"], batch["mono_depth_valid"], render_valid, self.depth_prior_kind
             )
         if "mono_normal" in batch and w.normal > 0 and self.step >= w.normal_start:
-            loss["normal_loss"] = w.normal * losses.normal_prior_loss(
+            loss["normal_loss"] = w.normal * self.loss_fns.normal_prior_loss(
                 outputs["normals"], outputs["depth_normals"], batch["mono_normal"], batch["mono_normal_valid"],
                 render_valid,
             )
         if "semantics" in batch and w.semantic > 0:
-            loss["semantic_loss"] = w.semantic * losses.semantic_loss(
+            loss["semantic_loss"] = w.semantic * self.loss_fns.semantic_loss(
                 outputs["semantics_probs"], labels=batch["semantics"], soft_labels=batch.get("semantics_probs")
             )
         if self._distortion_active() and outputs["distortion"] is not None:
             loss["distortion_loss"] = w.distortion * outputs["distortion"].mean()
         if w.normal_consistency > 0 and self.step >= w.normal_consistency_start:
-            loss["normal_consistency_loss"] = w.normal_consistency * losses.normal_consistency_loss(
+            loss["normal_consistency_loss"] = w.normal_consistency * self.loss_fns.normal_consistency_loss(
                 outputs["normals"], outputs["depth_normals"], outputs["accumulation"]
             )
         if self.training and "surfel_means" in outputs:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
 from typing import Optional
 
 import torch
@@ -123,3 +124,12 @@ def semantic_loss(
     valid = labels != ignore_label
     picked = torch.gather(log_p, -1, torch.where(valid, labels, torch.zeros_like(labels))[..., None])[..., 0]
     return _masked_mean(-picked, valid)
+
+
+def loss_functions(compiled: bool = False) -> SimpleNamespace:
+    """The image-space losses, optionally wrapped in torch.compile (shapes are fixed per image size)."""
+    fns = {f.__name__: f for f in (photometric_loss, mono_depth_loss, normal_prior_loss, semantic_loss,
+                                   normal_consistency_loss)}
+    if compiled:
+        fns = {name: torch.compile(f, dynamic=False) for name, f in fns.items()}
+    return SimpleNamespace(**fns)

@@ -4,7 +4,8 @@
 #   2. splatfacto trained alone (clean time), then meshed and scored
 #   3. once splatfacto's training is done: atlasgs and its ablations trained *concurrently* (separate processes;
 #      their mesh scores are unaffected, their train times are contended and not reported as speed) + parity
-#   4. alone again: merged-semantic-pass profile, the profile of an older package (BEFORE), rasterizer speed
+#   4. alone again: merged-semantic-pass profile, the profile of an older package (BEFORE), merged + compiled
+#      losses, rasterizer speed
 # Usage: bash benchmarks/device/one_call.sh SCENE PROFILE_STEPS COMPARE_STEPS "ATLASGS_METHODS"
 # Env: BEFORE=.device/OLD.tgz; PROFILE_ARGS extra ns-train args of the profiled runs.
 set -o pipefail
@@ -40,5 +41,6 @@ if [ -n "$BEFORE" ]; then
   python3 -m pip install -q --no-deps --no-index --no-build-isolation --target /tmp/site_before /tmp/before >/dev/null 2>&1
   PYTHONPATH=/tmp/site_before:$PYTHONPATH profile profile_before
 fi
+stamp "merged + compiled losses profile"; profile profile_compiled --pipeline.model.semantic-pass merged --pipeline.model.losses.compile True
 stamp speed; timeout 60 python3 benchmarks/rasterizer_speed.py --repeats 3 > $OUT/speed.txt 2>&1; tail -8 $OUT/speed.txt
 stamp done
