@@ -23,6 +23,7 @@ METHODS = {
     "atlasgs-no-2d": ["atlasgs", "--pipeline.model.structure.use-2d", "False"],
     "atlasgs-no-structure": ["atlasgs", "--pipeline.model.structure.enabled", "False"],
     "atlasgs-no-priors": ["atlasgs", "--pipeline.model.losses.depth", "0", "--pipeline.model.losses.normal", "0"],
+    "atlasgs-scale-cap": ["atlasgs", "--pipeline.model.max-initial-scale-voxels", "3"],
     "splatfacto": ["splatfacto"],
 }
 PAPER_STEPS = 40000
