@@ -130,6 +130,10 @@ def test_export_through_the_real_executable_writes_a_metric_mesh(tiny_run):
     assert near_surface.mean() > 0.6, near_surface.mean()
     info = json.loads((out / "export.json").read_text())
     assert info["faces"] == mesh.num_faces and info["views"] == 6
+    # the automatic scene box (rendered depth + 0.5 m) holds every vertex and is about the room's size
+    lo, hi = np.array(info["crop_box"][0]), np.array(info["crop_box"][1])
+    assert np.all(v >= lo - 1e-6) and np.all(v <= hi + 1e-6)
+    assert np.all(hi - lo > 1.0) and np.all(hi - lo < 2.0 * (np.array(ROOM_MAX) - np.array(ROOM_MIN)) + 1.0), (lo, hi)
     # a second export refuses to overwrite the user's mesh
     again = _run(args, cwd=root)
     assert again.returncode != 0 and "exists" in (again.stderr + again.stdout)
@@ -167,3 +171,17 @@ def test_confusion_matrix_iou_values():
     assert iou["ceiling"] == pytest.approx(50.0) and iou["mean"] == pytest.approx((100 / 3 + 200 / 3 + 50) / 3)
     with pytest.raises(ValueError, match="shape"):
         cm.add(truth, pred[:, :2])
+
+
+def test_scene_box_of_the_depth_ignores_far_floaters():
+    from atlasgs_ns.fusion.frames import DepthFrame
+    from atlasgs_ns.fusion.tsdf_torch import fused_bounds, robust_depth_box
+
+    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    depth = np.full((48, 64), 2.0, dtype=np.float32)
+    depth[0, :3] = 7.5  # three floater pixels far behind the wall
+    frame = DepthFrame(depth=depth, K=K, viewmat=np.eye(4))
+    lo, hi = robust_depth_box([frame], depth_trunc=8.0, margin=0.5, every=1)
+    assert hi[2] == pytest.approx(2.5, abs=1e-6) and lo[2] == pytest.approx(1.5, abs=1e-6)
+    assert fused_bounds([frame], depth_trunc=8.0, pad=0.0)[1][2] == pytest.approx(7.5)  # the plain box keeps them
+    assert robust_depth_box([DepthFrame(depth=np.zeros((4, 4), np.float32), K=K, viewmat=np.eye(4))], 8.0, 0.5) is None

@@ -31,3 +31,9 @@ def make_lpips_lazy() -> None:
     import torchmetrics.image.lpip as lpip_module
 
     lpip_module.LearnedPerceptualImagePatchSimilarity = LazyLPIPS  # type: ignore[misc]
+    import sys
+
+    for name in ("nerfstudio.models.splatfacto",):  # modules that bound the name at import time
+        module = sys.modules.get(name)
+        if module is not None and hasattr(module, "LearnedPerceptualImagePatchSimilarity"):
+            module.LearnedPerceptualImagePatchSimilarity = LazyLPIPS

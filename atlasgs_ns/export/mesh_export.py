@@ -12,6 +12,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from atlasgs_ns.fusion.fuse import fuse_tsdf
 from atlasgs_ns.fusion.mesh_io import write_mesh
+from atlasgs_ns.fusion.tsdf_torch import robust_depth_box
 
 
 @dataclass
@@ -38,7 +39,11 @@ class ExportAtlasGSMesh:
     min_accumulation: float = 0.5
     """Pixels with less accumulated opacity are not fused."""
     crop_box: Optional[Tuple[float, float, float, float, float, float]] = None
-    """xmin ymin zmin xmax ymax zmax in scene units; faces outside are removed."""
+    """xmin ymin zmin xmax ymax zmax in scene units; faces outside are removed. Default: the scene box below."""
+    scene_box_margin: float = 0.5
+    """Without --crop-box, fuse only inside the box of the rendered depth points (0.5-99.5th percentile per
+    axis) grown by this many scene units per side: a few floaters far outside the scene would otherwise blow
+    up the dense TSDF volume. Negative: no automatic box."""
     min_cluster_triangles: int = 0
     """Remove connected components with fewer triangles (0 keeps everything)."""
     backend: Literal["auto", "open3d", "torch"] = "auto"
@@ -58,6 +63,9 @@ class ExportAtlasGSMesh:
             raise FileExistsError(f"{mesh_path}: exists; pass --overwrite to replace it")
         if not self.load_config.is_file():
             raise FileNotFoundError(f"{self.load_config}: no such config file")
+        from atlasgs_ns.bench.offline import make_lpips_lazy
+
+        make_lpips_lazy()  # splatfacto builds LPIPS (a download) on load; exporting never uses it
         _, pipeline, _, _ = eval_setup(self.load_config, test_mode="inference")
         columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                    TimeRemainingColumn())
@@ -73,6 +81,12 @@ class ExportAtlasGSMesh:
             frames = list(render_depth_frames(pipeline, self.depth_output, self.min_accumulation,
                                               self.downscale, progress=tick))
         crop = None if self.crop_box is None else (tuple(self.crop_box[:3]), tuple(self.crop_box[3:]))
+        if crop is None and self.scene_box_margin >= 0:
+            box = robust_depth_box(frames, self.depth_trunc, self.scene_box_margin)
+            if box is not None:
+                crop = (tuple(float(v) for v in box[0]), tuple(float(v) for v in box[1]))
+                CONSOLE.print(f"Scene box of the rendered depth (+{self.scene_box_margin} per side): "
+                              f"{[round(v, 3) for v in crop[0]]} .. {[round(v, 3) for v in crop[1]]}")
         CONSOLE.print(f"Fusing {len(frames)} views (voxel {self.voxel_size}, backend {self.backend})")
         mesh = fuse_tsdf(frames, voxel_size=self.voxel_size, sdf_trunc=self.sdf_trunc, depth_trunc=self.depth_trunc,
                          backend=self.backend, crop_box=crop, min_cluster_triangles=self.min_cluster_triangles,
@@ -82,6 +96,7 @@ class ExportAtlasGSMesh:
         write_mesh(mesh_path, mesh, overwrite=self.overwrite)
         info = {"mesh": str(mesh_path), "vertices": mesh.num_vertices, "faces": mesh.num_faces,
                 "views": len(frames), "voxel_size": self.voxel_size, "depth_output": self.depth_output,
+                "crop_box": None if crop is None else [list(crop[0]), list(crop[1])],
                 "config": str(self.load_config), "frame": "original COLMAP (sparse/0) world frame"}
         tmp = self.output_dir / ".export.json.tmp"
         tmp.write_text(json.dumps(info, indent=2))

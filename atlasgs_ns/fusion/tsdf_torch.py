@@ -53,6 +53,21 @@ def fused_bounds(
     return lo, hi
 
 
+def robust_depth_box(
+    frames: Sequence[DepthFrame], depth_trunc: float, margin: float, percentile: float = 0.5, every: int = 16
+) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """Box of the back-projected depth between the `percentile` and 100 - `percentile` per axis, grown by
+    `margin`: what the views see, without the few far floaters that would blow up a dense TSDF grid.
+    Every `every`-th valid pixel is used. None without valid depth."""
+    samples = [pts[::every] for pts in (frame.backproject(depth_trunc) for frame in frames) if len(pts)]
+    if not samples:
+        return None
+    pts = np.concatenate(samples, 0)
+    lo = np.percentile(pts, percentile, axis=0) - margin
+    hi = np.percentile(pts, 100.0 - percentile, axis=0) + margin
+    return lo, hi
+
+
 class TorchTSDFVolume:
     """Dense TSDF grid. Voxel (i, j, k) has its centre at origin + (i, j, k) * voxel_size."""
 

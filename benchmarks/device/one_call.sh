@@ -11,7 +11,7 @@
 set -o pipefail
 scene=${1:?scene}; pstep=${2:-800}; csteps=${3:-3000}; variants=${4:-atlasgs atlasgs-no-2d atlasgs-no-structure}
 t0=$(date +%s); stamp() { echo "[+$(( $(date +%s) - t0 )) s] $*"; }
-source benchmarks/device/setup_env.sh > /tmp/setup_env.log 2>&1; tail -1 /tmp/setup_env.log
+source benchmarks/device/setup_env.sh > /tmp/setup_env.log 2>&1; set +e; tail -1 /tmp/setup_env.log
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/gpu.txt
 profile() {  # name [extra ns-train args]
   name=$1; shift
@@ -24,7 +24,7 @@ compare() {  # method
   cp /tmp/compare_$1/table.md $OUT/table_$1.md 2>/dev/null; cp /tmp/compare_$1/results.json $OUT/results_$1.json 2>/dev/null
   for f in /tmp/compare_$1/*.log; do grep -iE "Traceback|Error" -A4 $f | head -10; done
 }
-stamp profile; profile profile
+[ -n "$SKIP_PROFILE" ] || { stamp profile; profile profile; }
 stamp "splatfacto alone"; compare splatfacto & sf=$!
 for i in $(seq 1 200); do [ -f /tmp/compare_splatfacto/splatfacto.train.json ] && break; kill -0 $sf 2>/dev/null || break; sleep 2; done
 stamp "atlasgs variants concurrently: $variants"
