@@ -68,7 +68,7 @@ def compare(name: str, scene: dict, rows: list, detached_mode: str = "separate")
     ok = True
     radii_eq = (rref == rgot).float().mean().item()
     # Diagnostic only: integer screen radii are not an interface output (tiles only); float rounding at
-    # integer boundaries moves about 1 % of trained surfels by a pixel without changing any rendered output.
+    # integer boundaries: about 1 % of trained surfels differ on the H100 while every output agrees within 1e-3.
     rows.append((name, "radii (fraction equal, info)", f"{radii_eq:.6f}", "", "info"))
     for k in OUTPUTS:
         a, b = got[k], ref[k]
