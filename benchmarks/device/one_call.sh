@@ -43,4 +43,5 @@ if [ -n "$BEFORE" ]; then
 fi
 stamp "merged + compiled losses profile"; profile profile_compiled --pipeline.model.semantic-pass merged --pipeline.model.losses.compile True
 stamp speed; timeout 60 python3 benchmarks/rasterizer_speed.py --repeats 3 > $OUT/speed.txt 2>&1; tail -8 $OUT/speed.txt
+tar czf /tmp/all.tgz -C $OUT . && mv /tmp/all.tgz $OUT/all.tgz  # one file holds everything (only 8 come back)
 stamp done
