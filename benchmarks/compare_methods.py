@@ -24,6 +24,8 @@ METHODS = {
     "atlasgs-no-structure": ["atlasgs", "--pipeline.model.structure.enabled", "False"],
     "atlasgs-no-priors": ["atlasgs", "--pipeline.model.losses.depth", "0", "--pipeline.model.losses.normal", "0"],
     "atlasgs-scale-cap": ["atlasgs", "--pipeline.model.max-initial-scale-voxels", "3"],
+    "atlasgs-no-scale-cap": ["atlasgs", "--pipeline.model.max-initial-scale-voxels", "0"],
+    "atlasgs-paper-depth": ["atlasgs", "--pipeline.model.losses.depth", "0.25"],
     "splatfacto": ["splatfacto"],
 }
 PAPER_STEPS = 40000
