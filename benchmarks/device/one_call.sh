@@ -11,7 +11,7 @@
 set -o pipefail
 scene=${1:?scene}; pstep=${2:-800}; csteps=${3:-3000}; variants=${4:-atlasgs atlasgs-no-2d atlasgs-no-structure}
 t0=$(date +%s); stamp() { echo "[+$(( $(date +%s) - t0 )) s] $*"; }
-source benchmarks/device/setup_env.sh > /tmp/setup_env.log 2>&1; set +e; tail -1 /tmp/setup_env.log
+source benchmarks/device/setup_env.sh > /tmp/setup_env.log 2>&1; tail -1 /tmp/setup_env.log
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/gpu.txt
 profile() {  # name [extra ns-train args]
   name=$1; shift
