@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
-import os
 import sys
 import time
 from collections import defaultdict
@@ -84,7 +82,7 @@ def raster_pass_name(*args, **kwargs) -> str:
 
 def instrument(trainer, clock: PhaseClock) -> None:
     import atlasgs_ns.model.atlasgs_model as model_module
-    from atlasgs_ns.render import gsplat_backend, interface
+    from atlasgs_ns.render import interface
 
     model = trainer.pipeline.model
     wrap(trainer.pipeline.datamanager, "next_train", clock, "data (next_train)")
@@ -114,7 +112,6 @@ def instrument(trainer, clock: PhaseClock) -> None:
             return original_backward(self, *args, **kwargs)
 
     torch.Tensor.backward = timed_backward
-    del gsplat_backend
 
 
 def run_steps(trainer, first: int, count: int, clock: PhaseClock | None = None) -> float:
@@ -207,20 +204,9 @@ def main(argv: List[str] | None = None) -> None:
     ap.add_argument("--dump-surfels", type=Path, default=None)
     args = ap.parse_args(argv[:split])
 
-    from atlasgs_ns.bench.offline import make_lpips_lazy
+    from atlasgs_ns.bench.train_and_measure import setup_trainer
 
-    make_lpips_lazy()
-    import tyro
-    from nerfstudio.configs.method_configs import AnnotatedBaseConfigUnion
-    from nerfstudio.scripts.train import _set_random_seed
-
-    config = tyro.cli(AnnotatedBaseConfigUnion, args=argv[split + 1 :])
-    if config.data:
-        config.pipeline.datamanager.data = config.data
-    config.set_timestamp()
-    _set_random_seed(config.machine.seed)
-    trainer = config.setup(local_rank=0, world_size=1)
-    trainer.setup()
+    config, trainer = setup_trainer(argv[split + 1 :], save_config=False)
     cuda = torch.cuda.is_available()
 
     plain_seconds = run_steps(trainer, 0, args.steps)
@@ -257,10 +243,9 @@ def main(argv: List[str] | None = None) -> None:
         **{f"render_{k}": v for k, v in fps.items()},
         "dumped_surfels": dumped,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, args.out)
+    from atlasgs_ns.eval.eval_mesh import write_json_atomic
+
+    write_json_atomic(args.out, result, overwrite=True)
     print(f"{result['method']} on {result['device']}: {result['ms_per_step_steady']} ms/step steady "
           f"(first {args.steps} steps {result['ms_per_step_first_steps']} ms/step), {result['anchors']} anchors, "
           f"peak {result['peak_gpu_memory_gib_steady']} GiB, render {fps['fps']} FPS at {fps['resolution']}")

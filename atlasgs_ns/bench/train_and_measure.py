@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -47,6 +46,28 @@ def evaluate_test_views(pipeline) -> Dict[str, float]:
     return {f"test_{k}": float(sum(v) / len(v)) for k, v in values.items()}
 
 
+def setup_trainer(ns_train_args: List[str], save_config: bool):
+    """(config, set-up Trainer) from an ordinary `ns-train` command line, as ns-train builds them for one
+    process, with LPIPS made lazy (nothing here can download its weights)."""
+    from atlasgs_ns.bench.offline import make_lpips_lazy
+
+    make_lpips_lazy()
+    import tyro
+    from nerfstudio.configs.method_configs import AnnotatedBaseConfigUnion
+    from nerfstudio.scripts.train import _set_random_seed
+
+    config = tyro.cli(AnnotatedBaseConfigUnion, args=ns_train_args)
+    if config.data:
+        config.pipeline.datamanager.data = config.data
+    config.set_timestamp()
+    if save_config:
+        config.save_config()
+    _set_random_seed(config.machine.seed)
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    return config, trainer
+
+
 def main(argv: List[str] | None = None) -> Dict:
     argv = sys.argv[1:] if argv is None else argv
     if "--" not in argv:
@@ -56,21 +77,7 @@ def main(argv: List[str] | None = None) -> Dict:
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv[:split])
 
-    from atlasgs_ns.bench.offline import make_lpips_lazy
-
-    make_lpips_lazy()
-    import tyro
-    from nerfstudio.configs.method_configs import AnnotatedBaseConfigUnion
-    from nerfstudio.scripts.train import _set_random_seed
-
-    config = tyro.cli(AnnotatedBaseConfigUnion, args=argv[split + 1 :])
-    if config.data:
-        config.pipeline.datamanager.data = config.data
-    config.set_timestamp()
-    config.save_config()
-    _set_random_seed(config.machine.seed)
-    trainer = config.setup(local_rank=0, world_size=1)
-    trainer.setup()
+    config, trainer = setup_trainer(argv[split + 1 :], save_config=True)
     cuda = torch.cuda.is_available()
     if cuda:
         torch.cuda.synchronize()
@@ -92,10 +99,9 @@ def main(argv: List[str] | None = None) -> Dict:
         **_count_primitives(trainer.pipeline.model),
         **evaluate_test_views(trainer.pipeline),
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, args.out)
+    from atlasgs_ns.eval.eval_mesh import write_json_atomic
+
+    write_json_atomic(args.out, result, overwrite=True)
     print(json.dumps(result, indent=2))
     return result
 
