@@ -57,6 +57,24 @@ def check_model_folder(folder: Path, repo: str, option: str) -> Path:
     return folder
 
 
+def load_checked_model(folder: Path, repo: str, option: str, model_type: str, label: str, model_class):
+    """(folder, model, image processor) of a local transformers checkpoint of `model_type`.
+
+    The folder is checked first (check_model_folder); a folder holding another kind of model raises
+    MissingWeightsError naming `label` and the expected `model_type`.
+    """
+    from transformers import AutoConfig, AutoImageProcessor
+
+    folder = check_model_folder(folder, repo, option)
+    config = AutoConfig.from_pretrained(folder, local_files_only=True)
+    if config.model_type != model_type:
+        raise MissingWeightsError(folder, f"holds a '{config.model_type}' model, not {label} (model_type "
+                                  f"'{model_type}'); expected e.g. {repo}")
+    model = model_class.from_pretrained(folder, local_files_only=True)
+    processor = AutoImageProcessor.from_pretrained(folder, local_files_only=True, use_fast=False)
+    return folder, model, processor
+
+
 def pick_device(device: Optional[str] = None) -> torch.device:
     """The requested device, else the first CUDA GPU when there is one, else the CPU."""
     if device:

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from atlasgs_ns.priors.checkpoints import DEFAULT_DEPTH_REPO, MissingWeightsError, check_model_folder
+from atlasgs_ns.priors.checkpoints import DEFAULT_DEPTH_REPO, load_checked_model
 
 
 class DepthAnythingPredictor:
@@ -29,15 +29,10 @@ class DepthAnythingPredictor:
 
     @classmethod
     def load(cls, folder: Path, device: torch.device, option: str = "--depth-model") -> "DepthAnythingPredictor":
-        from transformers import AutoConfig, AutoImageProcessor, DepthAnythingForDepthEstimation
+        from transformers import DepthAnythingForDepthEstimation
 
-        folder = check_model_folder(folder, DEFAULT_DEPTH_REPO, option)
-        config = AutoConfig.from_pretrained(folder, local_files_only=True)
-        if config.model_type != "depth_anything":
-            raise MissingWeightsError(folder, f"holds a '{config.model_type}' model, not Depth Anything (model_type "
-                                      f"'depth_anything'); expected e.g. {DEFAULT_DEPTH_REPO}")
-        model = DepthAnythingForDepthEstimation.from_pretrained(folder, local_files_only=True)
-        processor = AutoImageProcessor.from_pretrained(folder, local_files_only=True, use_fast=False)
+        folder, model, processor = load_checked_model(folder, DEFAULT_DEPTH_REPO, option, "depth_anything",
+                                                      "Depth Anything", DepthAnythingForDepthEstimation)
         processor.do_pad = False  # Depth Anything resizes to multiples of the patch size; padding would shift the map
         return cls(model, processor, device, folder.name)
 

@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from jaxtyping import Float, Int
 from torch import Tensor
 
-from atlasgs_ns.priors.checkpoints import DEFAULT_SEMANTICS_REPO, MissingWeightsError, check_model_folder
+from atlasgs_ns.priors.checkpoints import DEFAULT_SEMANTICS_REPO, MissingWeightsError, load_checked_model
 from atlasgs_ns.priors.class_mapping import SceneKind, class_to_group, group_probabilities
 
 
@@ -55,15 +55,10 @@ class Mask2FormerSegmenter:
     @classmethod
     def load(cls, folder: Path, device: torch.device, scene_kind: SceneKind = "indoor",
              option: str = "--semantics-model") -> "Mask2FormerSegmenter":
-        from transformers import AutoConfig, AutoImageProcessor, Mask2FormerForUniversalSegmentation
+        from transformers import Mask2FormerForUniversalSegmentation
 
-        folder = check_model_folder(folder, DEFAULT_SEMANTICS_REPO, option)
-        config = AutoConfig.from_pretrained(folder, local_files_only=True)
-        if config.model_type != "mask2former":
-            raise MissingWeightsError(folder, f"holds a '{config.model_type}' model, not Mask2Former (model_type "
-                                      f"'mask2former'); expected e.g. {DEFAULT_SEMANTICS_REPO}")
-        model = Mask2FormerForUniversalSegmentation.from_pretrained(folder, local_files_only=True)
-        processor = AutoImageProcessor.from_pretrained(folder, local_files_only=True, use_fast=False)
+        folder, model, processor = load_checked_model(folder, DEFAULT_SEMANTICS_REPO, option, "mask2former",
+                                                      "Mask2Former", Mask2FormerForUniversalSegmentation)
         try:
             return cls(model, processor, device, folder.name, scene_kind)
         except ValueError as err:
