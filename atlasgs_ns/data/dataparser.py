@@ -46,6 +46,13 @@ class AtlasGSDataParserConfig(DataParserConfig):
     load_semantics: bool = True
     load_depth_priors: bool = True
     load_normal_priors: bool = True
+    depth_seed_stride: int = 0
+    """Also seed anchors from the depth priors: every N-th pixel of each training image, back-projected after
+    aligning its prior to the SfM points it observes (0 = off; SfM points only, as in the paper)."""
+    depth_seed_cell_m: float = 0.05
+    """Keep one depth-prior seed per cell of this size (scene units) so seeds do not outnumber the surface."""
+    depth_seed_max_error: float = 0.1
+    """Skip an image whose aligned prior misses its own SfM depths by more than this (median, relative)."""
 
 
 def _stem(name: str) -> str:
@@ -120,6 +127,9 @@ class AtlasGSDataParser(DataParser):
         map_files = self._find_map_files(scene, stems)
         aabb_half = self.config.scene_scale
         points = self._points_metadata(model, transform, scale)
+        if split == "train" and self.config.depth_seed_stride > 0:
+            points.update(self._depth_seed_metadata(model, chosen, map_files, images_on_disk, stems, meta,
+                                                    transform, scale))
         metadata = {
             **points,
             **map_files,
@@ -152,6 +162,29 @@ class AtlasGSDataParser(DataParser):
             "points3D_ids": torch.from_numpy(model.point_ids),
             "points3D_error": torch.from_numpy(model.points_error).float(),
         }
+
+    def _depth_seed_metadata(self, model: ColmapModel, views, map_files, images_on_disk, stems, meta,
+                             transform: torch.Tensor, scale: float) -> Dict[str, torch.Tensor]:
+        from atlasgs_ns.data.prior_seeds import depth_prior_seed_points, thin_to_cells
+
+        prior_files = map_files.get("mono_depth_filenames")
+        if prior_files is None:
+            raise contract.SceneDataError(
+                f"{Path(self.config.data) / MAP_FOLDERS['mono_depth']}: depth_seed_stride > 0 needs the depth priors"
+            )
+        xyz, rgb, alignments = depth_prior_seed_points(
+            model, views, prior_files, [images_on_disk[s] for s in stems], meta.depth_prior,
+            self.config.depth_seed_stride, max_relative_error=self.config.depth_seed_max_error,
+        )
+        xyz, rgb = thin_to_cells(xyz, rgb, self.config.depth_seed_cell_m)
+        used = [a for a in alignments if a is not None and a.relative_error <= self.config.depth_seed_max_error]
+        errors = [a.relative_error for a in used]
+        CONSOLE.print(
+            f"depth-prior seeds: {len(xyz)} points from {len(used)}/{len(views)} images "
+            f"(median alignment error {100 * float(np.median(errors)) if errors else float('nan'):.1f} %)"
+        )
+        xyz_normalised = original_to_normalised(torch.from_numpy(xyz).float(), transform, scale)
+        return {"prior_seed_xyz": xyz_normalised, "prior_seed_rgb": torch.from_numpy(rgb)}
 
     def _find_map_files(self, scene: Path, stems: List[str]) -> Dict[str, Optional[List[Path]]]:
         wanted = {

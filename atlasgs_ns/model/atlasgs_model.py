@@ -96,7 +96,10 @@ class AtlasGSModel(Model):
         self.voxel_size = self.config.voxel_size_m * scale
         if self.seed_points is None or self.seed_points[0].shape[0] == 0:
             raise ValueError("atlasgs needs SfM points to build its anchor grid; the scene's points3D is empty")
-        anchors = unique_voxel_centres(self.seed_points[0].float(), self.voxel_size)
+        seeds = self.seed_points[0].float()
+        if metadata.get("prior_seed_xyz") is not None:  # dataparser depth_seed_stride > 0
+            seeds = torch.cat([seeds, metadata["prior_seed_xyz"].to(seeds)], 0)
+        anchors = unique_voxel_centres(seeds, self.voxel_size)
         self.anchor_params = init_anchor_params(
             anchors, self.voxel_size, self.config.feature_dim, self.config.semantic_dim,
             self.config.offsets_per_anchor, seed=self.config.seed,

@@ -1,0 +1,219 @@
+"""Seed points back-projected from the monocular depth priors (beyond the paper).
+
+SfM leaves textureless walls and ceilings almost empty (the synthetic scenes have ~0.3 points/m^2 there,
+as real captures do), and an anchor grid built only from SfM points then has nothing to grow from on
+them. Each image's affine-invariant prior is aligned to the metric z-depth of the SfM points that image
+observes (robust least squares), and a sparse grid of its pixels is back-projected. Everything happens in
+the original (metric, OpenCV-camera) frame of the COLMAP model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from atlasgs_ns.data import contract
+from atlasgs_ns.data.colmap_model import ColmapModel, ColmapView
+
+
+@dataclass
+class PriorAlignment:
+    scale: float
+    shift: float
+    inliers: int
+    relative_error: float
+    """Median |aligned - reference depth| / reference depth over the inliers."""
+    reference: str = "sfm"
+    """"sfm": fitted to the view's own SfM points; "seeds": to the seeds of views aligned before it."""
+
+
+def robust_affine_fit(source: np.ndarray, target: np.ndarray, iterations: int = 4,
+                      min_points: int = 8) -> Optional[Tuple[float, float, np.ndarray]]:
+    """target ~ a * source + b by least squares, dropping residuals over 3 median absolute deviations
+    (at least 1 % of the target) each round. None with fewer than `min_points` samples left."""
+    keep = np.isfinite(source) & np.isfinite(target)
+    a = b = 0.0
+    for _ in range(iterations):
+        if keep.sum() < min_points:
+            return None
+        design = np.stack([source[keep], np.ones(int(keep.sum()))], axis=1)
+        (a, b), *_ = np.linalg.lstsq(design, target[keep], rcond=None)
+        residual = np.abs(a * source + b - target)
+        mad = np.median(residual[keep])
+        keep = keep & (residual <= max(3.0 * 1.4826 * mad, 0.01 * float(np.median(np.abs(target[keep])))))
+    if keep.sum() < min_points:
+        return None
+    return float(a), float(b), keep
+
+
+def sample_bilinear(image: np.ndarray, valid: np.ndarray, xy: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples [M] of `image` at COLMAP pixel coordinates `xy` [M,2] (pixel centres at +0.5),
+    and whether all four neighbours were valid and inside the image."""
+    h, w = image.shape
+    x, y = xy[:, 0] - 0.5, xy[:, 1] - 0.5
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    inside = (x0 >= 0) & (y0 >= 0) & (x0 + 1 < w) & (y0 + 1 < h)
+    x0, y0 = np.clip(x0, 0, w - 2), np.clip(y0, 0, h - 2)
+    fx, fy = x - x0, y - y0
+    corners = [(y0, x0, (1 - fx) * (1 - fy)), (y0, x0 + 1, fx * (1 - fy)),
+               (y0 + 1, x0, (1 - fx) * fy), (y0 + 1, x0 + 1, fx * fy)]
+    values = sum(weight * image[r, c].astype(np.float64) for r, c, weight in corners)
+    ok = inside & np.logical_and.reduce([valid[r, c] for r, c, _ in corners])
+    return values, ok
+
+
+def align_prior(prior: np.ndarray, valid: np.ndarray, xy: np.ndarray, z: np.ndarray, prior_kind: str,
+                reference: str, min_points: int = 8) -> Optional[PriorAlignment]:
+    """Scale and shift mapping the prior to metric z-depth (inverse depth for disparity priors), fitted to
+    reference depths `z` [M] seen at COLMAP pixel coordinates `xy` [M,2]. None when too few of them fall
+    on valid prior pixels or the fit is not increasing."""
+    values, on_valid = sample_bilinear(prior, valid, xy)
+    usable = (z > 0) & on_valid
+    source, z_ref = values[usable], z[usable]
+    target = z_ref if prior_kind == "depth" else 1.0 / z_ref
+    fit = robust_affine_fit(source, target, min_points=min_points)
+    if fit is None:
+        return None
+    a, b, keep = fit
+    if a <= 0:  # a prior that decreases with depth (or with disparity) is not an affine prior of it
+        return None
+    aligned = a * source[keep] + b
+    z_fit = aligned if prior_kind == "depth" else 1.0 / np.maximum(aligned, 1e-9)
+    relative_error = float(np.median(np.abs(z_fit - z_ref[keep]) / z_ref[keep]))
+    return PriorAlignment(a, b, int(keep.sum()), relative_error, reference)
+
+
+def sfm_references(view: ColmapView, points_xyz: np.ndarray, row_of_id: dict) -> Tuple[np.ndarray, np.ndarray]:
+    """(xy [M,2], z [M]) of the SfM points the view observes (observations of unknown points skipped)."""
+    observed = view.keypoint_point_ids >= 0
+    ids, xy = view.keypoint_point_ids[observed], view.keypoints_xy[observed]
+    rows = np.array([row_of_id.get(int(p), -1) for p in ids], dtype=np.int64)
+    xy, rows = xy[rows >= 0], rows[rows >= 0]
+    cam = points_xyz[rows] @ view.world_to_camera[:3, :3].T + view.world_to_camera[:3, 3]
+    return xy, cam[:, 2]
+
+
+def cloud_references(view: ColmapView, cloud: np.ndarray, cell: int = 8) -> Tuple[np.ndarray, np.ndarray]:
+    """(xy [M,2], z [M]) of the nearest point of `cloud` in each `cell`-pixel block of the view (a coarse
+    z-buffer, so surfaces hidden behind others mostly drop out), at the block's nearest point."""
+    cam = cloud @ view.world_to_camera[:3, :3].T + view.world_to_camera[:3, 3]
+    cam = cam[cam[:, 2] > 1e-6]
+    pix = cam @ view.K.T
+    xy = pix[:, :2] / pix[:, 2:3]
+    inside = (xy[:, 0] >= 1) & (xy[:, 1] >= 1) & (xy[:, 0] < view.width - 1) & (xy[:, 1] < view.height - 1)
+    xy, z = xy[inside], cam[inside, 2]
+    if len(z) == 0:
+        return np.zeros((0, 2)), np.zeros(0)
+    blocks_x = (view.width + cell - 1) // cell
+    block = (xy[:, 1] // cell).astype(np.int64) * blocks_x + (xy[:, 0] // cell).astype(np.int64)
+    order = np.lexsort((z, block))  # by block, nearest first
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = block[order][1:] != block[order][:-1]
+    chosen = order[first]
+    return xy[chosen], z[chosen]
+
+
+def backproject(depth: np.ndarray, keep: np.ndarray, view: ColmapView, stride: int) -> Tuple[np.ndarray, np.ndarray]:
+    """World points [N,3] of every `stride`-th pixel (pixel centres) where `keep`, and their (row, col)."""
+    h, w = depth.shape
+    rows, cols = np.meshgrid(np.arange(stride // 2, h, stride), np.arange(stride // 2, w, stride), indexing="ij")
+    rows, cols = rows.reshape(-1), cols.reshape(-1)
+    chosen = keep[rows, cols]
+    rows, cols = rows[chosen], cols[chosen]
+    z = depth[rows, cols].astype(np.float64)
+    pix = np.stack([cols + 0.5, rows + 0.5, np.ones_like(z)], axis=1)
+    cam = (pix @ np.linalg.inv(view.K).T) * z[:, None]
+    rotation, translation = view.world_to_camera[:3, :3], view.world_to_camera[:3, 3]
+    return (cam - translation) @ rotation, np.stack([rows, cols], axis=1)
+
+
+def depth_prior_seed_points(model: ColmapModel, views: Sequence[ColmapView], prior_files: Sequence[Path],
+                            image_files: Sequence[Path], prior_kind: str, stride: int,
+                            max_relative_error: float = 0.1, min_points: int = 8, max_passes: int = 3,
+                            ) -> Tuple[np.ndarray, np.ndarray, List[Optional[PriorAlignment]]]:
+    """(xyz [N,3] float64 in the COLMAP frame, rgb [N,3] uint8, per-view alignment or None).
+
+    Views are first aligned to their own SfM points. Views without enough of them (often the ones that
+    look at bare walls) are then aligned to the seeds of the views aligned so far, projected into them,
+    for up to `max_passes` rounds. A view contributes only when its fit is within `max_relative_error`
+    (median, relative), so a prior that is not affine in depth adds nothing rather than a wrong surface.
+    """
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    row_of_id = {int(pid): i for i, pid in enumerate(model.point_ids)}
+    priors = [contract.read_depth_prior(path, (v.height, v.width)) for v, path in zip(views, prior_files)]
+    alignments: List[Optional[PriorAlignment]] = []
+    for view, (prior, valid) in zip(views, priors):
+        xy, z = sfm_references(view, model.points_xyz, row_of_id)
+        alignments.append(align_prior(prior, valid, xy, z, prior_kind, "sfm", min_points))
+
+    def good(a: Optional[PriorAlignment]) -> bool:
+        return a is not None and a.relative_error <= max_relative_error
+
+    seeds: dict = {}
+    for round_index in range(max_passes + 1):
+        for i, view in enumerate(views):
+            if i not in seeds and good(alignments[i]):
+                seeds[i] = view_seeds(priors[i], alignments[i], view, image_files[i], prior_kind, stride)
+        pending = [i for i in range(len(views)) if not good(alignments[i])]
+        if not pending or not seeds or round_index == max_passes:
+            break
+        cloud = np.concatenate([xyz for xyz, _ in seeds.values()])
+        newly = 0
+        for i in pending:
+            xy, z = cloud_references(views[i], cloud)
+            alignments[i] = align_prior(priors[i][0], priors[i][1], xy, z, prior_kind, "seeds", min_points)
+            newly += int(good(alignments[i]))
+        if newly == 0:
+            break
+    if not seeds:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.uint8), alignments
+    ordered = [seeds[i] for i in sorted(seeds)]
+    return (np.concatenate([xyz for xyz, _ in ordered]), np.concatenate([rgb for _, rgb in ordered]).astype(np.uint8),
+            alignments)
+
+
+def view_seeds(prior_and_valid: Tuple[np.ndarray, np.ndarray], alignment: PriorAlignment, view: ColmapView,
+               image_path: Path, prior_kind: str, stride: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Back-projected seeds of one aligned view and their image colours. Pixels outside the 2nd-98th
+    percentile of the view's aligned depth are left out (a smooth prior is least reliable at its extremes)."""
+    import cv2
+
+    prior, valid = prior_and_valid
+    aligned = alignment.scale * prior + alignment.shift
+    depth = aligned if prior_kind == "depth" else 1.0 / np.where(aligned > 0, aligned, np.inf)
+    keep = valid & (depth > 0) & np.isfinite(depth)
+    if keep.sum() == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.uint8)
+    low, high = np.percentile(depth[keep], [2.0, 98.0])
+    keep &= (depth >= low) & (depth <= high)
+    xyz, pixels = backproject(depth, keep, view, stride)
+    image = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise contract.SceneDataError(f"{image_path}: cannot be read as an image")
+    rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    if rgb.shape[:2] != (view.height, view.width):
+        rgb = cv2.resize(rgb, (view.width, view.height), interpolation=cv2.INTER_AREA)
+    return xyz, rgb[pixels[:, 0], pixels[:, 1]]
+
+
+def thin_to_cells(xyz: np.ndarray, rgb: np.ndarray, cell: float) -> Tuple[np.ndarray, np.ndarray]:
+    """One point per occupied cube of side `cell`: the mean position and colour of the points in it
+    (views disagree by their priors' independent errors, so the mean is closer to the surface)."""
+    if cell <= 0:
+        raise ValueError(f"cell size must be positive, got {cell}")
+    if len(xyz) == 0:
+        return xyz, rgb
+    keys = np.floor(xyz / cell).astype(np.int64)
+    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    counts = np.bincount(inverse).astype(np.float64)[:, None]
+    mean_xyz = np.zeros((len(first), 3))
+    mean_rgb = np.zeros((len(first), 3))
+    np.add.at(mean_xyz, inverse, xyz)
+    np.add.at(mean_rgb, inverse, rgb.astype(np.float64))
+    order = np.argsort(first)  # cells in the order their first point came
+    return (mean_xyz / counts)[order], np.round(mean_rgb / counts)[order].astype(np.uint8)

@@ -1,0 +1,114 @@
+"""Depth-prior seed points: alignment to the SfM depths, back-projection onto the true surface."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from atlasgs_ns.data.colmap_model import read_colmap_model
+from atlasgs_ns.data.prior_seeds import depth_prior_seed_points, robust_affine_fit, thin_to_cells
+from scene_factory import CABINET_MAX, CABINET_MIN, ROOM_MAX, ROOM_MIN
+
+
+def _distance_to_scene(points: np.ndarray) -> np.ndarray:
+    """Distance of points inside the room to the nearest room face or cabinet face."""
+    to_room = np.minimum(np.abs(points - ROOM_MIN), np.abs(points - ROOM_MAX)).min(1)
+    centre, half = (CABINET_MIN + CABINET_MAX) / 2, (CABINET_MAX - CABINET_MIN) / 2
+    q = np.abs(points - centre) - half
+    sdf = np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(1), 0.0)
+    return np.minimum(to_room, np.abs(sdf))
+
+
+def _seed(scene: Path, kind: str, stride: int = 4, **kwargs):
+    model = read_colmap_model(scene / "sparse" / "0")
+    views = sorted(model.views, key=lambda v: v.name)
+    ext = next((scene / "depth_priors").iterdir()).suffix
+    priors = [scene / "depth_priors" / f"{Path(v.name).stem}{ext}" for v in views]
+    images = [scene / "images" / f"{Path(v.name).stem}.png" for v in views]
+    return depth_prior_seed_points(model, views, priors, images, kind, stride, **kwargs)
+
+
+def test_robust_fit_ignores_outliers():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(1, 5, 200)
+    y = 0.7 * x + 0.3
+    y[:30] += rng.uniform(2, 4, 30)  # 15 % gross outliers (wrong matches)
+    a, b, keep = robust_affine_fit(x, y)
+    assert abs(a - 0.7) < 1e-6 and abs(b - 0.3) < 1e-6
+    assert not keep[:30].any() and keep[30:].all()
+    assert robust_affine_fit(x[:5], y[:5]) is None  # too few samples
+
+
+@pytest.mark.parametrize("kind", ["depth", "disparity"])
+def test_seeds_lie_on_the_true_surface(make_tiny_scene, kind):
+    scene = make_tiny_scene(n_images=4, hw=(48, 64), depth_kind=kind)
+    xyz, rgb, alignments = _seed(scene, kind)
+    assert all(a is not None and a.relative_error < 1e-3 for a in alignments)
+    grid = 4 * 12 * 16  # 4 views, every 4th pixel of 48x64; the 2-98 % depth band drops about 4 %
+    assert xyz.shape[1] == 3 and 0.9 * grid < len(xyz) <= grid
+    assert rgb.shape == xyz.shape and rgb.dtype == np.uint8
+    assert np.percentile(_distance_to_scene(xyz), 99) < 0.005  # metres
+
+
+def test_a_prior_that_is_not_affine_in_depth_adds_nothing(make_tiny_scene):
+    scene = make_tiny_scene(n_images=4, hw=(48, 64))
+    first = sorted((scene / "depth_priors").iterdir())[0]
+    prior = np.load(first)
+    np.save(first, np.random.default_rng(1).uniform(0.5, 3.0, prior.shape).astype(np.float32))
+    xyz_all, _, alignments = _seed(scene, "depth")
+    assert alignments[0] is None or alignments[0].relative_error > 0.1
+    assert all(a.relative_error < 1e-3 for a in alignments[1:])
+    assert np.percentile(_distance_to_scene(xyz_all), 99) < 0.005
+
+
+def test_thinning_keeps_the_mean_of_each_cell():
+    xyz = np.array([[0.01, 0.01, 0.01], [0.03, 0.03, 0.04], [0.06, 0.0, 0.0], [-0.01, 0.0, 0.0]])
+    rgb = np.array([[10, 20, 30], [20, 40, 50], [1, 2, 3], [7, 8, 9]], dtype=np.uint8)
+    thinned, colours = thin_to_cells(xyz, rgb, 0.05)
+    np.testing.assert_allclose(thinned, [[0.02, 0.02, 0.025], xyz[2], xyz[3]])
+    assert colours.tolist() == [[15, 30, 40], [1, 2, 3], [7, 8, 9]]
+    with pytest.raises(ValueError, match="cell size"):
+        thin_to_cells(xyz, rgb, 0.0)
+
+
+def test_dataparser_adds_seeds_in_the_normalised_frame(make_tiny_scene):
+    from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig, normalised_to_original
+
+    scene = make_tiny_scene(n_images=4, hw=(48, 64))
+    parser = AtlasGSDataParserConfig(data=scene, eval_mode="all", depth_seed_stride=4, depth_seed_cell_m=0.05).setup()
+    outputs = parser.get_dataparser_outputs("train")
+    seeds = outputs.metadata["prior_seed_xyz"]
+    assert seeds.shape[0] > 100 and outputs.metadata["prior_seed_rgb"].shape == seeds.shape
+    original = normalised_to_original(seeds, outputs.dataparser_transform, outputs.dataparser_scale).numpy()
+    assert np.percentile(_distance_to_scene(original), 99) < 0.005
+    cells = np.floor(original / 0.05).astype(int)
+    assert len(np.unique(cells, axis=0)) == len(cells)  # one seed per 5 cm cell (cell means stay inside)
+    test_outputs = parser.get_dataparser_outputs("test")
+    assert "prior_seed_xyz" not in test_outputs.metadata  # only the training split seeds anchors
+
+
+def test_seeding_without_depth_priors_is_a_clear_error(make_tiny_scene):
+    from atlasgs_ns.data.contract import SceneDataError
+    from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
+
+    scene = make_tiny_scene(n_images=4, hw=(48, 64), depth=False)
+    parser = AtlasGSDataParserConfig(data=scene, eval_mode="all", depth_seed_stride=4).setup()
+    with pytest.raises(SceneDataError, match="depth_priors.*needs the depth priors"):
+        parser.get_dataparser_outputs("train")
+
+
+def test_views_without_sfm_points_are_aligned_to_the_seeds_of_the_others(make_tiny_scene):
+    scene = make_tiny_scene(n_images=4, hw=(48, 64))
+    model = read_colmap_model(scene / "sparse" / "0")
+    views = sorted(model.views, key=lambda v: v.name)
+    views[1].keypoint_point_ids[:] = -1  # as if SfM had matched nothing in this view (a bare wall)
+    priors = [scene / "depth_priors" / f"{Path(v.name).stem}.npy" for v in views]
+    images = [scene / "images" / f"{Path(v.name).stem}.png" for v in views]
+    xyz, _, alignments = depth_prior_seed_points(model, views, priors, images, "depth", 4)
+    assert [a.reference for a in alignments] == ["sfm", "seeds", "sfm", "sfm"]
+    assert alignments[1].relative_error < 0.01
+    assert np.percentile(_distance_to_scene(xyz), 99) < 0.005
+    alone, _, none_aligned = depth_prior_seed_points(model, views[1:2], priors[1:2], images[1:2], "depth", 4)
+    assert len(alone) == 0 and none_aligned == [None]  # nothing to align to: no seeds, no guess
