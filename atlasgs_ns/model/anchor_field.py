@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Union
 
 import torch
 from jaxtyping import Bool, Float, Int
@@ -69,14 +69,16 @@ def init_anchor_params(anchors: Float[Tensor, "A 3"], voxel_size: float, feature
     )
 
 
-def new_anchor_rows(anchors: Float[Tensor, "B 3"], like: nn.ParameterDict, voxel_size: float) -> dict:
-    """Rows to append for anchors grown at `anchors`, shaped like the existing parameters."""
+def new_anchor_rows(anchors: Float[Tensor, "B 3"], like: nn.ParameterDict, size: Union[float, Tensor]) -> dict:
+    """Rows to append for anchors grown at `anchors`, shaped like the existing parameters; their scaling
+    starts at `size` (one value, or one per anchor [B])."""
     b = anchors.shape[0]
     rows = {}
     for name, param in like.items():
         rows[name] = param.data.new_zeros((b,) + tuple(param.shape[1:]))
     rows["anchors"] = anchors.to(like["anchors"].dtype)
-    rows["scaling"] = torch.full_like(rows["scaling"], float(torch.log(torch.tensor(voxel_size))))
+    size = torch.as_tensor(size, dtype=rows["scaling"].dtype, device=rows["scaling"].device).expand(b)
+    rows["scaling"] = torch.log(size)[:, None].expand_as(rows["scaling"]).clone()
     return rows
 
 

@@ -36,6 +36,8 @@ class GrowthConfig:
     0.8 * 0.5 of its check interval). Statistics of rows not yet judged keep accumulating across
     refinements, so surfels seen from few views are judged too, just later."""
     max_anchors: int = 2_000_000
+    level_scaling: bool = True
+    """New anchors start with the scaling of the level cell that grew them (Scaffold-GS); False = one voxel."""
 
 
 class AnchorStatistics:
@@ -85,13 +87,14 @@ def min_visible_count(config: GrowthConfig) -> float:
 
 @torch.no_grad()
 def grow_candidates(params: nn.ParameterDict, stats: AnchorStatistics, surfel_positions: Float[Tensor, "AK 3"],
-                    voxel_size: float, config: GrowthConfig) -> Tuple[Tensor, Tensor]:
-    """New anchor positions [B,3] and the index of the anchor each grows from [B]."""
+                    voxel_size: float, config: GrowthConfig) -> Tuple[Tensor, Tensor, Tensor]:
+    """New anchor positions [B,3], the index of the anchor each grows from [B] and the cell size of the
+    level that grew it [B] (its initial scaling, as in Scaffold-GS: coarse cells start with large surfels)."""
     min_count = min_visible_count(config)
     mean_grad = stats.grad_sum / stats.slot_count.clamp_min(1.0)
     eligible = stats.slot_count >= min_count
     existing = params["anchors"].data
-    new_positions, parents = [], []
+    new_positions, parents, sizes = [], [], []
     for level in range(config.levels):
         size = voxel_size * config.level_size_factor ** (config.levels - 1 - level)
         threshold = config.grad_threshold * 2**level
@@ -104,10 +107,11 @@ def grow_candidates(params: nn.ParameterDict, stats: AnchorStatistics, surfel_po
         taken = occupied_mask(centres, torch.cat([existing] + new_positions, 0), size)
         new_positions.append(centres[~taken])
         parents.append((chosen[first] // stats.k)[~taken])
+        sizes.append(torch.full((int((~taken).sum()),), size, device=existing.device))
     if not new_positions:
         empty = existing.new_zeros((0, 3))
-        return empty, torch.zeros(0, dtype=torch.long, device=existing.device)
-    return torch.cat(new_positions, 0), torch.cat(parents, 0)
+        return empty, torch.zeros(0, dtype=torch.long, device=existing.device), existing.new_zeros(0)
+    return torch.cat(new_positions, 0), torch.cat(parents, 0), torch.cat(sizes, 0)
 
 
 def _unique_first(keys: Tensor) -> Tuple[Tensor, Tensor]:
@@ -139,11 +143,11 @@ def refine_anchors(params: nn.ParameterDict, optimizers: Dict[str, torch.optim.O
     judged_anchors = stats.anchor_count >= min_count
     grown = 0
     if grow:
-        positions, parents = grow_candidates(params, stats, surfel_positions, voxel_size, config)
+        positions, parents, sizes = grow_candidates(params, stats, surfel_positions, voxel_size, config)
         room = max(0, config.max_anchors - params["anchors"].shape[0])
-        positions, parents = positions[:room], parents[:room]
+        positions, parents, sizes = positions[:room], parents[:room], sizes[:room]
         if positions.shape[0] > 0:
-            rows = new_anchor_rows(positions, params, voxel_size)
+            rows = new_anchor_rows(positions, params, sizes if config.level_scaling else voxel_size)
             rows["geometry_features"] = params["geometry_features"].data[parents].clone()
             rows["semantic_features"] = params["semantic_features"].data[parents].clone()
             append_rows(params, optimizers, rows)
