@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import subprocess
 import sys
 import time
@@ -26,6 +27,14 @@ METHODS = {
     "atlasgs-scale-cap": ["atlasgs", "--pipeline.model.max-initial-scale-voxels", "3"],
     "atlasgs-no-scale-cap": ["atlasgs", "--pipeline.model.max-initial-scale-voxels", "0"],
     "atlasgs-paper-depth": ["atlasgs", "--pipeline.model.losses.depth", "0.25"],
+    "atlasgs-seeded": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "16"],
+    "atlasgs-seeded-no-2d": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "16",
+                             "--pipeline.model.structure.use-2d", "False"],
+    "atlasgs-seeded-no-structure": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "16",
+                                    "--pipeline.model.structure.enabled", "False"],
+    "atlasgs-seeded-paper-depth": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "16",
+                                   "--pipeline.model.losses.depth", "0.25"],
+    "atlasgs-voxel-growth-scale": ["atlasgs", "--pipeline.model.growth.level-scaling", "False"],
     "splatfacto": ["splatfacto"],
 }
 PAPER_STEPS = 40000
@@ -65,6 +74,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--voxel-size", type=float, default=0.01)
     ap.add_argument("--runs", type=Path, default=Path("/tmp/runs"))
+    ap.add_argument("--train-args", default="", help="extra ns-train arguments for every method, e.g. "
+                    "'--machine.device-type cpu'")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     py = sys.executable
@@ -74,9 +85,11 @@ def main() -> None:
         train_json = args.out / f"{name}.train.json"
         method_args = METHODS[name]
         data_args = ["atlasgs-data"] if method_args[0] == "splatfacto" else scaled_schedule(args.steps)
-        cmd = [py, "-m", "atlasgs_ns.bench.train_and_measure", "--out", str(train_json), "--",
+        cmd = [py, "-m", "atlasgs_ns.bench.train_and_measure", "--out", str(train_json),
+               "--render-dir", str(args.out / f"{name}_renders"), "--",
                *method_args, "--data", str(args.scene), "--max-num-iterations", str(args.steps),
-               "--output-dir", str(args.runs / name), "--experiment-name", name, *NO_EVAL, *data_args]
+               "--output-dir", str(args.runs / name), "--experiment-name", name, *NO_EVAL, *shlex.split(args.train_args),
+               *data_args]
         if run(cmd, args.out / f"{name}.train.log") != 0:
             results[name] = {"error": "training failed (see log)"}
             continue
@@ -100,16 +113,17 @@ def main() -> None:
         results[name] = {**train, "export_seconds": round(export_seconds, 1), **metrics,
                          "total_seconds": round(time.time() - started, 1)}
         (args.out / "results.json").write_text(json.dumps(results, indent=2))
-    rows = ["| method | steps | train s | s/1k steps | peak GPU GiB | primitives | test PSNR | Acc cm | Comp cm | CD cm | Prec % | Recall % | F1 % |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| method | steps | train s | s/1k steps | peak GPU GiB | primitives | test PSNR | train PSNR | test coverage | Acc cm | Comp cm | CD cm | Prec % | Recall % | F1 % |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         if "error" in r:
-            rows.append(f"| {name} | {r.get('error')} |" + " |" * 11)
+            rows.append(f"| {name} | {r.get('error')} |" + " |" * 13)
             continue
         prims = r.get("anchors", r.get("gaussians", ""))
         rows.append(
             f"| {name} | {r['steps']} | {r['train_seconds']} | {r['seconds_per_1k_steps']} | {r['peak_gpu_memory_gib']} | "
-            f"{prims} | {r.get('test_psnr', float('nan')):.2f} | {r['Acc']:.2f} | {r['Comp']:.2f} | {r['CD']:.2f} | "
+            f"{prims} | {r.get('test_psnr', float('nan')):.2f} | {r.get('train_psnr', float('nan')):.2f} | "
+            f"{r.get('test_coverage', float('nan')):.3f} | {r['Acc']:.2f} | {r['Comp']:.2f} | {r['CD']:.2f} | "
             f"{r['Prec']:.1f} | {r['Recall']:.1f} | {r['F1']:.1f} |")
     table = "\n".join(rows)
     tmp = args.out / ".table.md.tmp"

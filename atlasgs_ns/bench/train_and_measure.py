@@ -27,23 +27,44 @@ def _count_primitives(model) -> Dict[str, int]:
 
 
 @torch.no_grad()
-def evaluate_test_views(pipeline) -> Dict[str, float]:
+def evaluate_views(pipeline, split: str = "test", max_views: int = 0, render_dir: Path | None = None) -> Dict[str, float]:
+    """Mean PSNR/SSIM over the split's views on a black background, plus coverage (fraction of pixels with
+    accumulation > 0.5): low coverage means holes, high coverage with low PSNR means wrong surfaces.
+    `render_dir` receives up to three side-by-side PNGs (ground truth | render | accumulation)."""
     from atlasgs_ns.model.image_metrics import ImageMetrics
 
     metrics = ImageMetrics()
     metrics._lpips_unavailable = True  # LPIPS weights cannot be fetched on the benchmark machines
     pipeline.eval()
-    dataset = pipeline.datamanager.eval_dataset
+    manager = pipeline.datamanager
+    dataset = manager.eval_dataset if split == "test" else manager.train_dataset
+    count = len(dataset) if max_views <= 0 else min(max_views, len(dataset))
     values: Dict[str, List[float]] = {}
-    for index in range(len(dataset)):
+    for index in range(count):
         camera = dataset.cameras[index : index + 1].to(pipeline.device)
         gt = dataset.get_image_float32(index).to(pipeline.device)[..., :3]
         if hasattr(pipeline.model, "set_background"):
             pipeline.model.set_background(torch.zeros(3, device=pipeline.device))
         outputs = pipeline.model.get_outputs_for_camera(camera)
-        for key, value in metrics(gt, outputs["rgb"].clamp(0, 1)).items():
+        rgb = outputs["rgb"].clamp(0, 1)
+        for key, value in metrics(gt, rgb).items():
             values.setdefault(key, []).append(value)
-    return {f"test_{k}": float(sum(v) / len(v)) for k, v in values.items()}
+        accumulation = outputs.get("accumulation")
+        if accumulation is not None:
+            values.setdefault("coverage", []).append(float((accumulation > 0.5).float().mean()))
+        if render_dir is not None and index < 3:
+            _save_side_by_side(render_dir / f"{split}_{index:03d}.png", gt, rgb, accumulation)
+    return {f"{split}_{k}": float(sum(v) / len(v)) for k, v in values.items()}
+
+
+def _save_side_by_side(path: Path, gt, rgb, accumulation) -> None:
+    import numpy as np
+    from PIL import Image
+
+    panels = [gt, rgb] + ([accumulation.clamp(0, 1).expand_as(rgb)] if accumulation is not None else [])
+    image = torch.cat([p.detach().float().cpu() for p in panels], dim=1).numpy()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray((image * 255).round().astype(np.uint8)).save(path)
 
 
 def setup_trainer(ns_train_args: List[str], save_config: bool):
@@ -75,6 +96,8 @@ def main(argv: List[str] | None = None) -> Dict:
     split = argv.index("--")
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--train-views", type=int, default=8, help="training views scored after training (0 = none)")
+    parser.add_argument("--render-dir", type=Path, default=None, help="save a few test/train renders here")
     args = parser.parse_args(argv[:split])
 
     config, trainer = setup_trainer(argv[split + 1 :], save_config=True)
@@ -97,8 +120,10 @@ def main(argv: List[str] | None = None) -> Dict:
         "device": torch.cuda.get_device_name() if cuda else "cpu",
         "output_dir": str(config.get_base_dir()),
         **_count_primitives(trainer.pipeline.model),
-        **evaluate_test_views(trainer.pipeline),
+        **evaluate_views(trainer.pipeline, "test", render_dir=args.render_dir),
     }
+    if args.train_views > 0:
+        result.update(evaluate_views(trainer.pipeline, "train", args.train_views, render_dir=args.render_dir))
     from atlasgs_ns.eval.eval_mesh import write_json_atomic
 
     write_json_atomic(args.out, result, overwrite=True)
