@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+# depth-prior seeds every 16th pixel, one per 5 cm cell; surfels may start as large as that cell
+SEEDED = ["--pipeline.datamanager.dataparser.depth-seed-stride", "16", "--pipeline.model.max-initial-scale-voxels", "5"]
 # method name -> ns-train arguments (ablations are presets plus flags)
 METHODS = {
     "atlasgs": ["atlasgs"],
@@ -27,12 +29,12 @@ METHODS = {
     "atlasgs-scale-cap": ["atlasgs", "--pipeline.model.max-initial-scale-voxels", "3"],
     "atlasgs-no-scale-cap": ["atlasgs", "--pipeline.model.max-initial-scale-voxels", "0"],
     "atlasgs-paper-depth": ["atlasgs", "--pipeline.model.losses.depth", "0.25"],
-    "atlasgs-seeded": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "16"],
-    "atlasgs-seeded-no-2d": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "16",
+    "atlasgs-seeded": ["atlasgs", *SEEDED],
+    "atlasgs-seeded-no-2d": ["atlasgs", *SEEDED,
                              "--pipeline.model.structure.use-2d", "False"],
-    "atlasgs-seeded-no-structure": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "16",
+    "atlasgs-seeded-no-structure": ["atlasgs", *SEEDED,
                                     "--pipeline.model.structure.enabled", "False"],
-    "atlasgs-seeded-paper-depth": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "16",
+    "atlasgs-seeded-paper-depth": ["atlasgs", *SEEDED,
                                    "--pipeline.model.losses.depth", "0.25"],
     "atlasgs-voxel-growth-scale": ["atlasgs", "--pipeline.model.growth.level-scaling", "False"],
     "splatfacto": ["splatfacto"],
