@@ -246,3 +246,18 @@ def test_initial_scaling_follows_neighbour_spacing_with_optional_cap():
     spacing = (1.0 + 1.0 + 2**0.5) / 3.0  # mean distance to the 3 other corners of a unit square
     torch.testing.assert_close(torch.exp(free["scaling"]), torch.full((4, 5), spacing))
     torch.testing.assert_close(torch.exp(capped["scaling"]), torch.full((4, 5), 0.15))
+
+
+def test_fused_adam_config_steps_like_adam_and_falls_back_off_cuda():
+    from atlasgs_ns.engine.optimizers import FusedAdamOptimizerConfig
+
+    a, b = torch.nn.Parameter(torch.ones(3)), torch.nn.Parameter(torch.ones(3))
+    ours = FusedAdamOptimizerConfig(lr=0.1, eps=1e-15).setup([a])
+    reference = torch.optim.Adam([b], lr=0.1, eps=1e-15)
+    assert not ours.defaults.get("fused")  # CPU parameters: the default implementation
+    for _ in range(3):
+        for p, opt in ((a, ours), (b, reference)):
+            opt.zero_grad()
+            (p * torch.tensor([1.0, -2.0, 3.0])).sum().backward()
+            opt.step()
+    torch.testing.assert_close(a.data, b.data)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import torch
 import pytest
 
 from atlasgs_ns.data.colmap_model import read_colmap_model
@@ -112,3 +113,29 @@ def test_views_without_sfm_points_are_aligned_to_the_seeds_of_the_others(make_ti
     assert np.percentile(_distance_to_scene(xyz), 99) < 0.005
     alone, _, none_aligned = depth_prior_seed_points(model, views[1:2], priors[1:2], images[1:2], "depth", 4)
     assert len(alone) == 0 and none_aligned == [None]  # nothing to align to: no seeds, no guess
+
+
+def test_the_model_builds_anchors_from_sfm_points_and_seeds(make_tiny_scene, tmp_path):
+    import warnings
+
+    from atlasgs_ns.configs.method_configs import build_trainer_config
+    from atlasgs_ns.model.voxel_grid import unique_voxel_centres
+
+    scene = make_tiny_scene(n_images=4, hw=(48, 64))
+    counts = {}
+    for stride in (0, 4):
+        config = build_trainer_config("atlasgs-small", "indoor")
+        config.pipeline.datamanager.data = scene
+        config.pipeline.datamanager.dataparser.downscale_factor = 1
+        config.pipeline.datamanager.dataparser.depth_seed_stride = stride
+        config.output_dir = tmp_path / f"runs_{stride}"
+        config.vis = "tensorboard"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            pipeline = config.pipeline.setup(device="cpu", test_mode="val")
+        model, metadata = pipeline.model, pipeline.datamanager.train_dataparser_outputs.metadata
+        expected = unique_voxel_centres(
+            torch.cat([metadata["points3D_xyz"]] + ([metadata["prior_seed_xyz"]] if stride else [])), model.voxel_size)
+        torch.testing.assert_close(model.anchor_params["anchors"].data, expected)
+        counts[stride] = model.num_anchors
+    assert counts[4] > counts[0]  # seeds add anchors where the (here dense) SfM points left cells empty

@@ -3,20 +3,20 @@
 from __future__ import annotations
 
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
-from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.plugins.types import MethodSpecification
 
 from atlasgs_ns.configs.presets import apply_overrides, load_preset
 from atlasgs_ns.data.datamanager import AtlasGSDatamanagerConfig
 from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
+from atlasgs_ns.engine.optimizers import FusedAdamOptimizerConfig
 from atlasgs_ns.engine.trainer import AtlasGSPipelineConfig, AtlasGSTrainerConfig
 from atlasgs_ns.model.atlasgs_model import AtlasGSModelConfig
 
 
 def _adam(lr: float, lr_final: float | None, max_steps: int) -> dict:
     scheduler = None if lr_final is None else ExponentialDecaySchedulerConfig(lr_final=lr_final, max_steps=max_steps)
-    return {"optimizer": AdamOptimizerConfig(lr=lr, eps=1e-15), "scheduler": scheduler}
+    return {"optimizer": FusedAdamOptimizerConfig(lr=lr, eps=1e-15), "scheduler": scheduler}
 
 
 def optimizers(max_steps: int) -> dict:
