@@ -37,6 +37,8 @@ class LossWeights:
     ssim_lambda: float = 0.2
     depth: float = 0.25
     depth_start: int = 0
+    depth_norm: Literal["l2", "l1"] = "l2"
+    """Penalty on the relative residual of the aligned depth prior (l2: squared, l1: absolute)."""
     normal: float = 0.1
     normal_start: int = 0
     semantic: float = 1.0
@@ -293,7 +295,8 @@ class AtlasGSModel(Model):
         render_valid = outputs["accumulation"].detach() > 0.5
         if "mono_depth" in batch and w.depth > 0 and self.step >= w.depth_start:
             loss["depth_loss"] = w.depth * self.loss_fns.mono_depth_loss(
-                outputs["depth"], batch["mono_depth"], batch["mono_depth_valid"], render_valid, self.depth_prior_kind
+                outputs["depth"], batch["mono_depth"], batch["mono_depth_valid"], render_valid, self.depth_prior_kind,
+                norm=w.depth_norm,
             )
         if "mono_normal" in batch and w.normal > 0 and self.step >= w.normal_start:
             loss["normal_loss"] = w.normal * self.loss_fns.normal_prior_loss(

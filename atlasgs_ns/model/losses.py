@@ -52,8 +52,10 @@ def mono_depth_loss(
     render_valid: Bool[Tensor, "H W 1"],
     prior_kind: str = "depth",
     min_pixels: int = 16,
+    norm: str = "l2",
 ) -> Tensor:
-    """Scale-and-shift invariant depth loss against an affine-invariant prior.
+    """Scale-and-shift invariant depth loss against an affine-invariant prior (`norm` "l2" squared or "l1"
+    absolute relative residual).
 
     The prior is aligned to the render (not the render to the prior, as the paper writes it): the
     residual is then in the render's own units whatever the prior's arbitrary scale, so one weight
@@ -71,7 +73,8 @@ def mono_depth_loss(
     a, b = fit_scale_shift(p, d, m)
     residual = d - (a * p + b)
     scale = _masked_mean(d.detach().abs(), mask).clamp_min(1e-6)  # relative error: disparity and depth alike
-    loss = _masked_mean((residual / scale).pow(2), mask)
+    relative = residual / scale
+    loss = _masked_mean(relative.pow(2) if norm == "l2" else relative.abs(), mask)
     return torch.where(m.sum() >= min_pixels, loss, torch.zeros_like(loss))
 
 
