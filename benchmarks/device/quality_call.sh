@@ -4,6 +4,7 @@
 # and scored with the same evaluator (benchmarks/compare_methods.py), with a few test/train renders.
 # Usage: bash benchmarks/device/quality_call.sh SCENE STEPS "ATLASGS_METHODS" [DEADLINE_S]
 # Every compare is cut at DEADLINE_S (default 540) from the start so that what finished still comes back.
+# Env: CONCURRENT=1 starts splatfacto together with the variants (no clean splatfacto time).
 set -o pipefail
 scene=${1:?scene}; steps=${2:-3000}; variants=${3:-atlasgs atlasgs-seeded}; deadline=${4:-540}
 t0=$(date +%s); stamp() { echo "[+$(( $(date +%s) - t0 )) s] $*"; }
@@ -17,7 +18,10 @@ compare() {  # method
   for f in /tmp/compare_$1/*.log; do grep -iE "Traceback|Error" -A4 $f | head -10; done
 }
 stamp "splatfacto alone"; compare splatfacto & sf=$!
-for i in $(seq 1 200); do [ -f /tmp/compare_splatfacto/splatfacto.train.json ] && break; kill -0 $sf 2>/dev/null || break; sleep 2; done
+# CONCURRENT=1: no clean splatfacto time (everything starts at once; for a short device budget)
+[ -n "$CONCURRENT" ] || for i in $(seq 1 200); do
+  [ -f /tmp/compare_splatfacto/splatfacto.train.json ] && break; kill -0 $sf 2>/dev/null || break; sleep 2
+done
 stamp "atlasgs variants concurrently: $variants"
 pids=""; for m in $variants; do compare $m & pids="$pids $!"; done
 wait $sf $pids
