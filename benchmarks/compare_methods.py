@@ -29,7 +29,9 @@ METHODS = {
     "atlasgs-scale-cap": ["atlasgs", "--pipeline.model.max-initial-scale-voxels", "3"],
     "atlasgs-no-scale-cap": ["atlasgs", "--pipeline.model.max-initial-scale-voxels", "0"],
     "atlasgs-paper-depth": ["atlasgs", "--pipeline.model.losses.depth", "0.25"],
-    "atlasgs-seeded": ["atlasgs", *SEEDED],
+    "atlasgs-seeded": ["atlasgs", *SEEDED],  # the atlasgs preset's own seeding (kept explicit for older runs)
+    "atlasgs-unseeded": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "0",
+                         "--pipeline.model.max-initial-scale-voxels", "3"],
     "atlasgs-seeded-no-2d": ["atlasgs", *SEEDED,
                              "--pipeline.model.structure.use-2d", "False"],
     "atlasgs-seeded-no-structure": ["atlasgs", *SEEDED,
