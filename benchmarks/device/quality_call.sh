@@ -14,7 +14,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/gpu.tx
 compare() {  # method
   timeout $(left) python3 benchmarks/compare_methods.py --scene $scene --steps $steps --methods $1 --out /tmp/compare_$1 \
     > /tmp/compare_$1.out 2>&1
-  cp /tmp/compare_$1/table.md $OUT/table_$1.md 2>/dev/null; cp /tmp/compare_$1/*.json $OUT/ 2>/dev/null
+  cp /tmp/compare_$1/table.md $OUT/table_$1.md 2>/dev/null; cp /tmp/compare_$1/*.train.json /tmp/compare_$1/*.metrics.json $OUT/ 2>/dev/null
   for f in /tmp/compare_$1/*.log; do grep -iE "Traceback|Error" -A4 $f | head -10; done
 }
 stamp "splatfacto alone"; compare splatfacto & sf=$!
