@@ -201,8 +201,9 @@ def view_seeds(prior_and_valid: Tuple[np.ndarray, np.ndarray], alignment: PriorA
 
 
 def thin_to_cells(xyz: np.ndarray, rgb: np.ndarray, cell: float) -> Tuple[np.ndarray, np.ndarray]:
-    """One point per occupied cube of side `cell`: the mean position and colour of the points in it
-    (views disagree by their priors' independent errors, so the mean is closer to the surface)."""
+    """One point per occupied cube of side `cell`: the mean position and colour of the points in it.
+    (Small scene: the same median distance to the true surface as keeping the first point, 5.3 cm, and a
+    slightly shorter tail, 16.4 against 17.5 cm at the 90th percentile: the views' errors are correlated.)"""
     if cell <= 0:
         raise ValueError(f"cell size must be positive, got {cell}")
     if len(xyz) == 0:
