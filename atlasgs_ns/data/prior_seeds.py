@@ -3,8 +3,10 @@
 SfM leaves textureless walls and ceilings almost empty (the synthetic scenes have ~0.3 points/m^2 there,
 as real captures do), and an anchor grid built only from SfM points then has nothing to grow from on
 them. Each image's affine-invariant prior is aligned to the metric z-depth of the SfM points that image
-observes (robust least squares), and a sparse grid of its pixels is back-projected. Everything happens in
-the original (metric, OpenCV-camera) frame of the COLMAP model.
+observes (least squares with median-absolute-deviation outlier rejection; a line fit on two axes of
+different units, so cv2.fitLine's orthogonal distance does not apply), images without enough SfM points are
+aligned to the seeds of the others, and a sparse grid of pixels is back-projected. Everything happens in the
+original (metric, OpenCV-camera) frame of the COLMAP model.
 """
 
 from __future__ import annotations
