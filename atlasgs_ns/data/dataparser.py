@@ -165,7 +165,7 @@ class AtlasGSDataParser(DataParser):
 
     def _depth_seed_metadata(self, model: ColmapModel, views, map_files, images_on_disk, stems, meta,
                              transform: torch.Tensor, scale: float) -> Dict[str, torch.Tensor]:
-        from atlasgs_ns.data.prior_seeds import depth_prior_seed_points, thin_to_cells
+        from atlasgs_ns.data.prior_seeds import depth_prior_seed_points, thin_to_cells, usable
 
         prior_files = map_files.get("mono_depth_filenames")
         if prior_files is None:
@@ -177,7 +177,7 @@ class AtlasGSDataParser(DataParser):
             self.config.depth_seed_stride, max_relative_error=self.config.depth_seed_max_error,
         )
         xyz, rgb = thin_to_cells(xyz, rgb, self.config.depth_seed_cell_m)
-        used = [a for a in alignments if a is not None and a.relative_error <= self.config.depth_seed_max_error]
+        used = [a for a in alignments if usable(a, self.config.depth_seed_max_error)]
         errors = [a.relative_error for a in used]
         CONSOLE.print(
             f"depth-prior seeds: {len(xyz)} points from {len(used)}/{len(views)} images "

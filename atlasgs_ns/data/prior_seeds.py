@@ -19,6 +19,7 @@ import numpy as np
 
 from atlasgs_ns.data import contract
 from atlasgs_ns.data.colmap_model import ColmapModel, ColmapView
+from atlasgs_ns.data.resize import resize_image
 
 
 @dataclass
@@ -30,6 +31,11 @@ class PriorAlignment:
     """Median |aligned - reference depth| / reference depth over the inliers."""
     reference: str = "sfm"
     """"sfm": fitted to the view's own SfM points; "seeds": to the seeds of views aligned before it."""
+
+
+def usable(alignment: Optional[PriorAlignment], max_relative_error: float) -> bool:
+    """Whether an alignment exists and fits its references within `max_relative_error` (median)."""
+    return alignment is not None and alignment.relative_error <= max_relative_error
 
 
 def robust_affine_fit(source: np.ndarray, target: np.ndarray, iterations: int = 4,
@@ -152,15 +158,12 @@ def depth_prior_seed_points(model: ColmapModel, views: Sequence[ColmapView], pri
         xy, z = sfm_references(view, model.points_xyz, row_of_id)
         alignments.append(align_prior(prior, valid, xy, z, prior_kind, "sfm", min_points))
 
-    def good(a: Optional[PriorAlignment]) -> bool:
-        return a is not None and a.relative_error <= max_relative_error
-
     seeds: dict = {}
     for round_index in range(max_passes + 1):
         for i, view in enumerate(views):
-            if i not in seeds and good(alignments[i]):
+            if i not in seeds and usable(alignments[i], max_relative_error):
                 seeds[i] = view_seeds(priors[i], alignments[i], view, image_files[i], prior_kind, stride)
-        pending = [i for i in range(len(views)) if not good(alignments[i])]
+        pending = [i for i in range(len(views)) if not usable(alignments[i], max_relative_error)]
         if not pending or not seeds or round_index == max_passes:
             break
         cloud = np.concatenate([xyz for xyz, _ in seeds.values()])
@@ -168,7 +171,7 @@ def depth_prior_seed_points(model: ColmapModel, views: Sequence[ColmapView], pri
         for i in pending:
             xy, z = cloud_references(views[i], cloud)
             alignments[i] = align_prior(priors[i][0], priors[i][1], xy, z, prior_kind, "seeds", min_points)
-            newly += int(good(alignments[i]))
+            newly += int(usable(alignments[i], max_relative_error))
         if newly == 0:
             break
     if not seeds:
@@ -182,8 +185,6 @@ def view_seeds(prior_and_valid: Tuple[np.ndarray, np.ndarray], alignment: PriorA
                image_path: Path, prior_kind: str, stride: int) -> Tuple[np.ndarray, np.ndarray]:
     """Back-projected seeds of one aligned view and their image colours. Pixels outside the 2nd-98th
     percentile of the view's aligned depth are left out (a smooth prior is least reliable at its extremes)."""
-    import cv2
-
     prior, valid = prior_and_valid
     aligned = alignment.scale * prior + alignment.shift
     depth = aligned if prior_kind == "depth" else 1.0 / np.where(aligned > 0, aligned, np.inf)
@@ -193,12 +194,7 @@ def view_seeds(prior_and_valid: Tuple[np.ndarray, np.ndarray], alignment: PriorA
     low, high = np.percentile(depth[keep], [2.0, 98.0])
     keep &= (depth >= low) & (depth <= high)
     xyz, pixels = backproject(depth, keep, view, stride)
-    image = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise contract.SceneDataError(f"{image_path}: cannot be read as an image")
-    rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-    if rgb.shape[:2] != (view.height, view.width):
-        rgb = cv2.resize(rgb, (view.width, view.height), interpolation=cv2.INTER_AREA)
+    rgb = resize_image(contract.read_image(image_path), (view.height, view.width))
     return xyz, rgb[pixels[:, 0], pixels[:, 1]]
 
 
