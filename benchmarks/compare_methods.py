@@ -18,8 +18,6 @@ import sys
 import time
 from pathlib import Path
 
-# depth-prior seeds every 16th pixel, one per 5 cm cell; surfels may start as large as that cell
-SEEDED = ["--pipeline.datamanager.dataparser.depth-seed-stride", "16", "--pipeline.model.max-initial-scale-voxels", "5"]
 # method name -> ns-train arguments (ablations are presets plus flags)
 METHODS = {
     "atlasgs": ["atlasgs"],
@@ -29,15 +27,8 @@ METHODS = {
     "atlasgs-scale-cap": ["atlasgs", "--pipeline.model.max-initial-scale-voxels", "3"],
     "atlasgs-no-scale-cap": ["atlasgs", "--pipeline.model.max-initial-scale-voxels", "0"],
     "atlasgs-paper-depth": ["atlasgs", "--pipeline.model.losses.depth", "0.25"],
-    "atlasgs-seeded": ["atlasgs", *SEEDED],  # the atlasgs preset's own seeding (kept explicit for older runs)
     "atlasgs-unseeded": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "0",
-                         "--pipeline.model.max-initial-scale-voxels", "3"],
-    "atlasgs-seeded-no-2d": ["atlasgs", *SEEDED,
-                             "--pipeline.model.structure.use-2d", "False"],
-    "atlasgs-seeded-no-structure": ["atlasgs", *SEEDED,
-                                    "--pipeline.model.structure.enabled", "False"],
-    "atlasgs-seeded-paper-depth": ["atlasgs", *SEEDED,
-                                   "--pipeline.model.losses.depth", "0.25"],
+                         "--pipeline.model.max-initial-scale-voxels", "3"],  # the paper's SfM-only grid
     "atlasgs-voxel-growth-scale": ["atlasgs", "--pipeline.model.growth.level-scaling", "False"],
     "splatfacto": ["splatfacto"],
 }

@@ -6,7 +6,7 @@
 # Every compare is cut at DEADLINE_S (default 540) from the start so that what finished still comes back.
 # Env: CONCURRENT=1 starts splatfacto together with the variants (no clean splatfacto time).
 set -o pipefail
-scene=${1:?scene}; steps=${2:-3000}; variants=${3:-atlasgs atlasgs-seeded}; deadline=${4:-540}
+scene=${1:?scene}; steps=${2:-3000}; variants=${3:-atlasgs atlasgs-unseeded}; deadline=${4:-540}
 t0=$(date +%s); stamp() { echo "[+$(( $(date +%s) - t0 )) s] $*"; }
 left() { echo $(( deadline - ($(date +%s) - t0) )); }
 source benchmarks/device/setup_env.sh > /tmp/setup_env.log 2>&1; tail -1 /tmp/setup_env.log
