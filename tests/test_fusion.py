@@ -127,6 +127,31 @@ def test_torch_backend_grid_limit_message(room):
         fuse_tsdf_torch(frames, voxel_size=0.01, sdf_trunc=0.05, depth_trunc=10.0, device="cpu", progress=False, max_voxels=1000)
 
 
+def test_default_grid_limit_follows_free_memory(room):
+    import torch
+
+    from atlasgs_ns.fusion.tsdf_torch import default_max_voxels, fuse_tsdf_torch
+
+    cpu = torch.device("cpu")
+    # half of 48 GB of host memory at 48 bytes per voxel; the device budget binds when it is smaller
+    assert default_max_voxels(cpu, host_bytes=48 * 10**9) == 5 * 10**8
+    assert default_max_voxels(cpu, host_bytes=48 * 10**9, device_bytes=2 * 10**9) == 5 * 10**7
+    assert default_max_voxels(cpu) > 0  # measured on this machine
+    _, _, frames = room
+    # with no max_voxels the limit comes from the memory: a tiny host budget refuses the grid, a normal one fuses it
+    import atlasgs_ns.fusion.tsdf_torch as tsdf_torch
+
+    original = tsdf_torch.available_host_bytes
+    try:
+        tsdf_torch.available_host_bytes = lambda: 2 * 48 * 1000
+        with pytest.raises(ValueError, match="--max-voxels"):
+            fuse_tsdf_torch(frames, voxel_size=0.01, sdf_trunc=0.05, depth_trunc=10.0, device="cpu", progress=False)
+    finally:
+        tsdf_torch.available_host_bytes = original
+    mesh = fuse_tsdf_torch(frames, voxel_size=0.05, sdf_trunc=0.2, depth_trunc=10.0, device="cpu", progress=False)
+    assert not mesh.is_empty()
+
+
 @pytest.mark.parametrize("backend", [_backend_param(b) for b in BACKENDS])
 def test_crop_box_and_small_components(room, backend):
     _, _, frames = room

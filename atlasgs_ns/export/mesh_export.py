@@ -48,6 +48,9 @@ class ExportAtlasGSMesh:
     """Remove connected components with fewer triangles (0 keeps everything)."""
     backend: Literal["auto", "open3d", "torch"] = "auto"
     """'open3d' (CPU), 'torch' (CPU or GPU, no open3d needed), or 'auto' (torch on CUDA, else open3d)."""
+    max_voxels: Optional[int] = None
+    """Torch backend: the most voxels its dense TSDF grid may have (default: what fits in half the free GPU
+    and host memory, about 20 bytes per voxel on the GPU and 48 on the host)."""
     downscale: int = 1
     """Render the views at 1/downscale resolution."""
     overwrite: bool = False
@@ -90,7 +93,7 @@ class ExportAtlasGSMesh:
         CONSOLE.print(f"Fusing {len(frames)} views (voxel {self.voxel_size}, backend {self.backend})")
         mesh = fuse_tsdf(frames, voxel_size=self.voxel_size, sdf_trunc=self.sdf_trunc, depth_trunc=self.depth_trunc,
                          backend=self.backend, crop_box=crop, min_cluster_triangles=self.min_cluster_triangles,
-                         progress=True)
+                         progress=True, max_voxels=self.max_voxels)
         if mesh.is_empty():
             raise RuntimeError("TSDF fusion produced an empty mesh: check --depth-trunc, --voxel-size and the run")
         write_mesh(mesh_path, mesh, overwrite=self.overwrite)

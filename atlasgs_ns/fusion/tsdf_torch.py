@@ -213,6 +213,42 @@ def _trilinear(grid: np.ndarray, coords: np.ndarray) -> np.ndarray:
     return out
 
 
+# Bytes per voxel: on the device tsdf + weight + colour (float32); on the host during extraction the same
+# copies plus masks and the marching-cubes volume.
+DEVICE_BYTES_PER_VOXEL = 20
+HOST_BYTES_PER_VOXEL = 48
+
+
+def available_host_bytes() -> Optional[int]:
+    """MemAvailable from /proc/meminfo (Linux); None where it cannot be read."""
+    try:
+        with open("/proc/meminfo") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def default_max_voxels(device: torch.device, host_bytes: Optional[int] = None,
+                       device_bytes: Optional[int] = None) -> int:
+    """Largest dense grid that fits in half the free memory: the device's (CUDA) and the host's.
+
+    host_bytes / device_bytes override the measured free memory (tests). Without any measurement: 2e8.
+    """
+    budgets = []
+    host = available_host_bytes() if host_bytes is None else host_bytes
+    if host is not None:
+        budgets.append(host // 2 // HOST_BYTES_PER_VOXEL)
+    if device.type == "cuda":
+        free = torch.cuda.mem_get_info(device)[0] if device_bytes is None else device_bytes
+        budgets.append(free // 2 // DEVICE_BYTES_PER_VOXEL)
+    elif device_bytes is not None:
+        budgets.append(device_bytes // 2 // DEVICE_BYTES_PER_VOXEL)
+    return int(min(budgets)) if budgets else 200_000_000
+
+
 def fuse_tsdf_torch(
     frames: Sequence[DepthFrame],
     voxel_size: float,
@@ -221,13 +257,16 @@ def fuse_tsdf_torch(
     device: Optional[str | torch.device] = "auto",
     crop_box=None,
     progress: bool = True,
-    max_voxels: int = 200_000_000,
+    max_voxels: Optional[int] = None,
 ) -> TriangleMesh:
     """Fuse depth frames into a mesh with the dense torch TSDF (see module docstring).
 
-    Raises ValueError when the grid would exceed `max_voxels` (about 20 bytes per voxel with colour).
+    Raises ValueError when the grid would exceed `max_voxels` (default: what fits in half the free
+    device and host memory, `default_max_voxels`).
     """
     dev = resolve_device(device)
+    if max_voxels is None:
+        max_voxels = default_max_voxels(dev)
     bounds = fused_bounds(frames, depth_trunc, pad=sdf_trunc + voxel_size, crop_box=crop_box)
     if bounds is None:
         return TriangleMesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
@@ -240,7 +279,8 @@ def fuse_tsdf_torch(
         raise ValueError(
             f"TSDF grid {dims[0]}x{dims[1]}x{dims[2]} = {n:.3g} voxels at voxel_size {voxel_size} over the box "
             f"{np.round(lo, 3).tolist()}..{np.round(hi, 3).tolist()} exceeds max_voxels={max_voxels:.3g}; "
-            "use a larger voxel_size, a crop_box or a smaller depth_trunc"
+            "(half the free memory); use a larger voxel_size, a crop_box, a smaller depth_trunc or, where memory "
+            "allows, a larger max_voxels (ns-export atlasgs-mesh --max-voxels)"
         )
     with_color = all(f.rgb is not None for f in frames)
     volume = TorchTSDFVolume(lo, dims, voxel_size, sdf_trunc, with_color, dev)
