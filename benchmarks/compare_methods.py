@@ -29,6 +29,11 @@ METHODS = {
     "atlasgs-paper-depth": ["atlasgs", "--pipeline.model.losses.depth", "0.25"],
     "atlasgs-unseeded": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "0",
                          "--pipeline.model.max-initial-scale-voxels", "3"],  # the paper's SfM-only grid
+    "atlasgs-unseeded-no-2d": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "0",
+                              "--pipeline.model.max-initial-scale-voxels", "3", "--pipeline.model.structure.use-2d", "False"],
+    "atlasgs-unseeded-no-structure": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "0",
+                                      "--pipeline.model.max-initial-scale-voxels", "3",
+                                      "--pipeline.model.structure.enabled", "False"],
     "atlasgs-seed-10cm": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-cell-m", "0.1"],  # ~4x fewer anchors
     "atlasgs-voxel-growth-scale": ["atlasgs", "--pipeline.model.growth.level-scaling", "False"],
     "splatfacto": ["splatfacto"],
