@@ -19,22 +19,19 @@ import time
 from pathlib import Path
 
 # method name -> ns-train arguments (ablations are presets plus flags)
+SEEDED = ["--pipeline.datamanager.dataparser.depth-seed-stride", "16", "--pipeline.model.max-initial-scale-voxels", "5"]
 METHODS = {
-    "atlasgs": ["atlasgs"],
+    "atlasgs": ["atlasgs"],  # the paper's SfM-only anchor grid
     "atlasgs-no-2d": ["atlasgs", "--pipeline.model.structure.use-2d", "False"],
     "atlasgs-no-structure": ["atlasgs", "--pipeline.model.structure.enabled", "False"],
     "atlasgs-no-priors": ["atlasgs", "--pipeline.model.losses.depth", "0", "--pipeline.model.losses.normal", "0"],
-    "atlasgs-scale-cap": ["atlasgs", "--pipeline.model.max-initial-scale-voxels", "3"],
     "atlasgs-no-scale-cap": ["atlasgs", "--pipeline.model.max-initial-scale-voxels", "0"],
     "atlasgs-paper-depth": ["atlasgs", "--pipeline.model.losses.depth", "0.25"],
-    "atlasgs-unseeded": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "0",
-                         "--pipeline.model.max-initial-scale-voxels", "3"],  # the paper's SfM-only grid
-    "atlasgs-unseeded-no-2d": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "0",
-                              "--pipeline.model.max-initial-scale-voxels", "3", "--pipeline.model.structure.use-2d", "False"],
-    "atlasgs-unseeded-no-structure": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-stride", "0",
-                                      "--pipeline.model.max-initial-scale-voxels", "3",
-                                      "--pipeline.model.structure.enabled", "False"],
-    "atlasgs-seed-10cm": ["atlasgs", "--pipeline.datamanager.dataparser.depth-seed-cell-m", "0.1"],  # ~4x fewer anchors
+    # anchors also seeded from the depth priors (the third session's preset): 5 cm and 10 cm seed cells
+    "atlasgs-seeded": ["atlasgs", *SEEDED],
+    "atlasgs-seeded-no-2d": ["atlasgs", *SEEDED, "--pipeline.model.structure.use-2d", "False"],
+    "atlasgs-seeded-no-structure": ["atlasgs", *SEEDED, "--pipeline.model.structure.enabled", "False"],
+    "atlasgs-seeded-10cm": ["atlasgs", *SEEDED, "--pipeline.datamanager.dataparser.depth-seed-cell-m", "0.1"],
     "atlasgs-voxel-growth-scale": ["atlasgs", "--pipeline.model.growth.level-scaling", "False"],
     "splatfacto": ["splatfacto"],
 }

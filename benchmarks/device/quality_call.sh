@@ -7,7 +7,7 @@
 # Env: ALONE="splatfacto atlasgs" methods trained alone first (default splatfacto); CONCURRENT=1 starts them together
 # with the variants (no clean times).
 set -o pipefail
-scene=${1:?scene}; steps=${2:-3000}; variants=${3:-atlasgs atlasgs-unseeded}; deadline=${4:-540}
+scene=${1:?scene}; steps=${2:-3000}; variants=${3:-atlasgs atlasgs-seeded}; deadline=${4:-540}
 t0=$(date +%s); stamp() { echo "[+$(( $(date +%s) - t0 )) s] $*"; }
 left() { echo $(( deadline - ($(date +%s) - t0) )); }
 source benchmarks/device/setup_env.sh > /tmp/setup_env.log 2>&1; tail -1 /tmp/setup_env.log
