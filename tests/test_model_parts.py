@@ -239,6 +239,33 @@ def test_decode_surfels_shapes_and_frustum_selection():
     assert torch.all(surfels.slot_index < 3)
 
 
+def test_decode_keeps_exactly_the_positive_opacity_surfels_in_order():
+    g = torch.Generator().manual_seed(3)
+    anchors = torch.rand(40, 3, generator=g) + torch.tensor([0.0, 0.0, 2.0])
+    params = init_anchor_params(anchors, 0.05, 8, 8, offsets_per_anchor=5, seed=1)
+    with torch.no_grad():
+        params["offsets"].normal_(0.0, 1.0, generator=g)
+    decoders = SurfelDecoders(8, 8, 5, 16)
+    with torch.no_grad():  # about half of the surfels get a negative opacity
+        decoders.opacity[-1].bias.normal_(0.0, 1.0, generator=g)
+    selected = torch.rand(40, generator=g) > 0.3
+    surfels = decode_surfels(params, decoders, torch.zeros(3), selected)
+    ids = torch.nonzero(selected).squeeze(1)
+    attrs = decoders(params["geometry_features"][ids], params["semantic_features"][ids],
+                     torch.nn.functional.normalize(anchors[ids], dim=-1))
+    keep = attrs.opacity > 0
+    assert 0 < int(keep.sum()) < keep.numel()
+    slots = (ids[:, None] * 5 + torch.arange(5)[None])[keep]
+    assert torch.equal(surfels.slot_index, slots) and torch.equal(surfels.anchor_index, slots // 5)
+    assert torch.allclose(surfels.opacities, attrs.opacity[keep]) and torch.allclose(surfels.quats, attrs.quats[keep])
+    scaling = torch.exp(params["scaling"][ids])
+    means = (anchors[ids][:, None] + params["offsets"][ids] * scaling[:, None, :3])[keep]
+    assert torch.allclose(surfels.means, means)
+    surfels.means.sum().backward()  # gradient reaches only the kept slots' offsets
+    grad_slots = params["offsets"].grad.abs().sum(-1).reshape(-1).nonzero().squeeze(1)
+    assert torch.equal(grad_slots, slots)
+
+
 def test_initial_scaling_follows_neighbour_spacing_with_optional_cap():
     anchors = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]])
     free = init_anchor_params(anchors, 0.05, 4, 4, offsets_per_anchor=2)

@@ -111,16 +111,22 @@ def decode_surfels(params: nn.ParameterDict, decoders: SurfelDecoders, camera_ce
     k = decoders.k
     means = anchors[:, None, :] + params["offsets"][anchor_ids] * scaling[:, None, :3]
     scales = scaling[:, None, 3:] * torch.sigmoid(attrs.scale_logits)
-    keep = attrs.opacity > 0.0  # Scaffold-GS: only surfels with positive opacity exist
     slot = anchor_ids[:, None] * k + torch.arange(k, device=anchor_ids.device)[None, :]
+    # Scaffold-GS: only surfels with positive opacity exist. One nonzero (one host sync) for all eight
+    # attributes, where boolean indexing each would sync eight times; same row-major order.
+    kept = (attrs.opacity > 0.0).reshape(-1).nonzero().squeeze(1)
+
+    def pick(values: Tensor) -> Tensor:  # [A', K, ...] -> [N, ...]
+        return values.reshape(-1, *values.shape[2:]).index_select(0, kept)
+
     return Surfels(
-        means=means[keep],
-        quats=attrs.quats[keep],
-        scales=scales[keep],
-        opacities=attrs.opacity[keep],
-        colors=attrs.colors[keep],
-        semantic_logits=attrs.semantic_logits[keep],
-        anchor_index=anchor_ids[:, None].expand(-1, k)[keep],
-        slot_index=slot[keep],
+        means=pick(means),
+        quats=pick(attrs.quats),
+        scales=pick(scales),
+        opacities=pick(attrs.opacity),
+        colors=pick(attrs.colors),
+        semantic_logits=pick(attrs.semantic_logits),
+        anchor_index=pick(anchor_ids[:, None].expand(-1, k)),
+        slot_index=pick(slot),
         decoded_anchor_ids=anchor_ids,
     )
