@@ -248,6 +248,15 @@ def test_urban_runs_without_ceiling():
     other = PlaneIndicators(has_ceiling=False)
     other.load_state_dict(state)
     assert torch.equal(other.gravity, indicators.gravity) and bool(other.valid_floor)
+    assert other.gravity_ok and other.floor_ok and not other.ceiling_ok  # host mirrors follow the load
+    holder = torch.nn.Module()  # also when a parent module loads the checkpoint
+    holder.planes = PlaneIndicators(has_ceiling=False)
+    assert not holder.planes.floor_ok
+    holder.load_state_dict({f"planes.{k}": v for k, v in state.items()})
+    assert holder.planes.floor_ok and holder.planes.gravity_ok
+    holder.planes.valid_floor.fill_(False)  # a direct write (distributed broadcast) needs _mirror_flags
+    holder.planes._mirror_flags()
+    assert not holder.planes.floor_ok
 
 
 def test_too_few_points_warns_and_turns_terms_off(room):

@@ -110,7 +110,7 @@ def indicator_structure_loss_3d(
 ) -> Optional[Dict[str, Tensor]]:
     """structure_loss_3d with the indicators' current planes; None while gravity is invalid, and the
     floor / ceiling plane terms left out while their planes are invalid."""
-    if not bool(indicators.valid_gravity):
+    if not indicators.gravity_ok:
         return None
     return structure_loss_3d(
         indicators.gravity, indicators.floor_offset if indicators.floor_ok else None,

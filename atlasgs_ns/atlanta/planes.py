@@ -7,7 +7,9 @@ would need a second tensor for the reference and makes re-initialisation change 
 vector is reset to unit length whenever an estimate is loaded.
 
 Validity flags are buffers: a term that needs a plane stays off while its flag is False (too few
-labelled points so far), and they travel with checkpoints.
+labelled points so far), and they travel with checkpoints. Each has a Python mirror that the per-step
+checks read, so that asking "is the floor valid?" never waits for the GPU; the mirrors follow every
+`load_estimate` and `load_state_dict`.
 """
 
 from __future__ import annotations
@@ -35,6 +37,16 @@ class PlaneIndicators(nn.Module):
         self.register_buffer("valid_gravity", torch.tensor(False))
         self.register_buffer("valid_floor", torch.tensor(False))
         self.register_buffer("valid_ceiling", torch.tensor(False))
+        self._valid = {"gravity": False, "floor": False, "ceiling": False}  # host mirrors of the buffers
+        self.register_load_state_dict_post_hook(lambda module, _keys: module._mirror_flags())
+
+    def _mirror_flags(self) -> None:
+        """Re-read the host mirrors from the buffers (after anything wrote the buffers directly)."""
+        self._valid = {name: bool(getattr(self, f"valid_{name}")) for name in self._valid}
+
+    @property
+    def gravity_ok(self) -> bool:
+        return self._valid["gravity"]
 
     # ------------------------------------------------------------------------------------ access
     @property
@@ -47,11 +59,11 @@ class PlaneIndicators(nn.Module):
 
     @property
     def floor_ok(self) -> bool:
-        return bool(self.valid_gravity) and bool(self.valid_floor)
+        return self._valid["gravity"] and self._valid["floor"]
 
     @property
     def ceiling_ok(self) -> bool:
-        return self.has_ceiling and bool(self.valid_gravity) and bool(self.valid_ceiling)
+        return self.has_ceiling and self._valid["gravity"] and self._valid["ceiling"]
 
     def param_groups(self) -> Dict[str, List[nn.Parameter]]:
         params = [self.gravity_raw, self.floor_offset]
@@ -77,10 +89,11 @@ class PlaneIndicators(nn.Module):
             self.valid_ceiling.fill_(est.valid_ceiling)
         else:
             self.valid_ceiling.fill_(False)
+        self._mirror_flags()
 
     def to_estimate(self, source: str = "indicators") -> PlaneEstimate:
         """Current values as a PlaneEstimate in the model's (normalised) frame; invalid parts are None."""
-        g = self.gravity.detach().double().cpu().numpy() if bool(self.valid_gravity) else None
+        g = self.gravity.detach().double().cpu().numpy() if self.gravity_ok else None
         floor = float(self.floor_offset.detach()) if self.floor_ok else None
         ceiling = float(self.ceiling_offset.detach()) if self.ceiling_ok else None
         return PlaneEstimate(gravity=g, floor_offset=floor, ceiling_offset=ceiling, source=source)

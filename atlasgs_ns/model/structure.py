@@ -115,12 +115,12 @@ class StructureTerms:
                                     config=self.config.init)
         if report["reinitialised"] and optimizer is not None:
             optimizer.state.clear()  # old Adam moments belong to the previous estimate
-        if bool(self.planes.valid_gravity):
+        if self.planes.gravity_ok:
             normals = surfel_normals_world(quats)
             walls = estimate_wall_directions(normals.cpu(), probs.cpu(), self.planes.gravity.detach().cpu())
             self.wall_directions = to_tensor(walls, normals)
             report["wall_directions_deg"] = [round(float(a), 2) for a in walls.angles_deg]
-        if self.transform is not None and bool(self.planes.valid_gravity):
+        if self.transform is not None and self.planes.gravity_ok:
             report["planes_original"] = planes_to_original(self.planes.to_estimate(), self.transform, self.scale).as_dict()
         self.last_report = report
         reasons = "; ".join(report["reasons"]) or "agrees"
@@ -140,7 +140,7 @@ class StructureTerms:
         return total
 
     def loss_2d(self, world_to_camera_rotation: Tensor, depth_normals: Tensor, pixel_probs: Tensor) -> Optional[Tensor]:
-        if not bool(self.planes.valid_gravity):
+        if not self.planes.gravity_ok:
             return None
         probs = pixel_probs.detach()
         probs = probs / probs.sum(-1, keepdim=True).clamp_min(1e-6)

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# One method trained alone for STEPS steps with the paper's schedule scaled to STEPS (atlasgs methods), as long
+# as one 10-minute call allows; prints and returns the train_and_measure JSON (s / 1k steps, anchors, peak
+# memory, test/train PSNR). No export: a checkpoint of a long run does not fit the returned files.
+# Usage: bash benchmarks/device/long_call.sh METHOD STEPS [TIMEOUT_S]   (METHOD: a compare_methods.py name)
+set -o pipefail
+method=${1:?method}; steps=${2:?steps}; limit=${3:-560}
+t0=$(date +%s); stamp() { echo "[+$(( $(date +%s) - t0 )) s] $*"; }
+source benchmarks/device/setup_env.sh > /tmp/setup_env.log 2>&1; tail -1 /tmp/setup_env.log
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/gpu.txt
+args=$(python3 - "$method" "$steps" <<'PY'
+import shlex, sys
+sys.path.insert(0, "benchmarks")
+import compare_methods as c
+method, steps = sys.argv[1], int(sys.argv[2])
+m = c.METHODS[method]
+data = ["atlasgs-data"] if m[0] == "splatfacto" else c.scaled_schedule(steps)
+print(shlex.join([*m, "--data", ".device/scenes/full", "--max-num-iterations", str(steps), "--output-dir", "/tmp/long",
+                  *c.NO_EVAL, *data]))
+PY
+)
+stamp "$method, $steps steps: $args"
+timeout $(( limit - ($(date +%s) - t0) )) python3 -m atlasgs_ns.bench.train_and_measure --out $OUT/$method.$steps.json \
+  --train-views 8 -- $args > $OUT/$method.$steps.log 2>&1
+grep -E "Traceback|Error" -A3 $OUT/$method.$steps.log | head -8
+cat $OUT/$method.$steps.json 2>/dev/null
+stamp done
