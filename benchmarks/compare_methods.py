@@ -58,6 +58,16 @@ NO_EVAL = ["--vis", "tensorboard", "--steps-per-eval-image", "1000000", "--steps
            "--steps-per-eval-batch", "0", "--steps-per-save", "1000000"]
 
 
+def ns_train_args(name: str, scene: Path, steps: int, output_dir: Path, extra: list = ()) -> list:
+    """ns-train arguments of benchmark method `name`: its preset and flags, the paper schedule scaled to
+    `steps` (atlasgs) or the atlasgs-data parser (splatfacto), no evaluation during training; `extra`
+    goes before the dataparser subcommand."""
+    method_args = METHODS[name]
+    data_args = ["atlasgs-data"] if method_args[0] == "splatfacto" else scaled_schedule(steps)
+    return [*method_args, "--data", str(scene), "--max-num-iterations", str(steps), "--output-dir", str(output_dir),
+            "--experiment-name", name, *NO_EVAL, *extra, *data_args]
+
+
 def run(cmd, log: Path) -> int:
     print("$", " ".join(cmd), flush=True)
     with log.open("w") as handle:
@@ -81,13 +91,9 @@ def main() -> None:
     for name in args.methods:
         started = time.time()
         train_json = args.out / f"{name}.train.json"
-        method_args = METHODS[name]
-        data_args = ["atlasgs-data"] if method_args[0] == "splatfacto" else scaled_schedule(args.steps)
         cmd = [py, "-m", "atlasgs_ns.bench.train_and_measure", "--out", str(train_json),
                "--render-dir", str(args.out / f"{name}_renders"), "--",
-               *method_args, "--data", str(args.scene), "--max-num-iterations", str(args.steps),
-               "--output-dir", str(args.runs / name), "--experiment-name", name, *NO_EVAL, *shlex.split(args.train_args),
-               *data_args]
+               *ns_train_args(name, args.scene, args.steps, args.runs / name, shlex.split(args.train_args))]
         if run(cmd, args.out / f"{name}.train.log") != 0:
             results[name] = {"error": "training failed (see log)"}
             continue

@@ -254,8 +254,8 @@ def test_urban_runs_without_ceiling():
     assert not holder.planes.floor_ok
     holder.load_state_dict({f"planes.{k}": v for k, v in state.items()})
     assert holder.planes.floor_ok and holder.planes.gravity_ok
-    holder.planes.valid_floor.fill_(False)  # a direct write (distributed broadcast) needs _mirror_flags
-    holder.planes._mirror_flags()
+    holder.planes.valid_floor.fill_(False)  # a direct write (distributed broadcast) needs refresh_valid_flags
+    holder.planes.refresh_valid_flags()
     assert not holder.planes.floor_ok
 
 

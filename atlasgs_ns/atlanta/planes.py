@@ -38,9 +38,9 @@ class PlaneIndicators(nn.Module):
         self.register_buffer("valid_floor", torch.tensor(False))
         self.register_buffer("valid_ceiling", torch.tensor(False))
         self._valid = {"gravity": False, "floor": False, "ceiling": False}  # host mirrors of the buffers
-        self.register_load_state_dict_post_hook(lambda module, _keys: module._mirror_flags())
+        self.register_load_state_dict_post_hook(lambda module, _keys: module.refresh_valid_flags())
 
-    def _mirror_flags(self) -> None:
+    def refresh_valid_flags(self) -> None:
         """Re-read the host mirrors from the buffers (after anything wrote the buffers directly)."""
         self._valid = {name: bool(getattr(self, f"valid_{name}")) for name in self._valid}
 
@@ -89,7 +89,7 @@ class PlaneIndicators(nn.Module):
             self.valid_ceiling.fill_(est.valid_ceiling)
         else:
             self.valid_ceiling.fill_(False)
-        self._mirror_flags()
+        self.refresh_valid_flags()
 
     def to_estimate(self, source: str = "indicators") -> PlaneEstimate:
         """Current values as a PlaneEstimate in the model's (normalised) frame; invalid parts are None."""

@@ -219,34 +219,26 @@ DEVICE_BYTES_PER_VOXEL = 20
 HOST_BYTES_PER_VOXEL = 48
 
 
-def available_host_bytes() -> Optional[int]:
-    """MemAvailable from /proc/meminfo (Linux); None where it cannot be read."""
-    try:
-        with open("/proc/meminfo") as handle:
-            for line in handle:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        return None
-    return None
+def available_host_bytes() -> int:
+    """Host memory available to new allocations (psutil, a nerfstudio dependency)."""
+    import psutil
+
+    return int(psutil.virtual_memory().available)
 
 
 def default_max_voxels(device: torch.device, host_bytes: Optional[int] = None,
                        device_bytes: Optional[int] = None) -> int:
-    """Largest dense grid that fits in half the free memory: the device's (CUDA) and the host's.
+    """Largest dense grid that fits in half the free memory of the host and, on CUDA, of the device.
 
-    host_bytes / device_bytes override the measured free memory (tests). Without any measurement: 2e8.
+    host_bytes / device_bytes override the measured free memory (tests).
     """
-    budgets = []
     host = available_host_bytes() if host_bytes is None else host_bytes
-    if host is not None:
-        budgets.append(host // 2 // HOST_BYTES_PER_VOXEL)
-    if device.type == "cuda":
-        free = torch.cuda.mem_get_info(device)[0] if device_bytes is None else device_bytes
-        budgets.append(free // 2 // DEVICE_BYTES_PER_VOXEL)
-    elif device_bytes is not None:
-        budgets.append(device_bytes // 2 // DEVICE_BYTES_PER_VOXEL)
-    return int(min(budgets)) if budgets else 200_000_000
+    budget = host // 2 // HOST_BYTES_PER_VOXEL
+    if device_bytes is None and device.type == "cuda":
+        device_bytes = torch.cuda.mem_get_info(device)[0]
+    if device_bytes is not None:
+        budget = min(budget, device_bytes // 2 // DEVICE_BYTES_PER_VOXEL)
+    return int(budget)
 
 
 def fuse_tsdf_torch(
@@ -265,8 +257,9 @@ def fuse_tsdf_torch(
     device and host memory, `default_max_voxels`).
     """
     dev = resolve_device(device)
+    limit_source = "given"
     if max_voxels is None:
-        max_voxels = default_max_voxels(dev)
+        max_voxels, limit_source = default_max_voxels(dev), "half the free memory"
     bounds = fused_bounds(frames, depth_trunc, pad=sdf_trunc + voxel_size, crop_box=crop_box)
     if bounds is None:
         return TriangleMesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
@@ -278,8 +271,8 @@ def fuse_tsdf_torch(
     if n > max_voxels:
         raise ValueError(
             f"TSDF grid {dims[0]}x{dims[1]}x{dims[2]} = {n:.3g} voxels at voxel_size {voxel_size} over the box "
-            f"{np.round(lo, 3).tolist()}..{np.round(hi, 3).tolist()} exceeds max_voxels={max_voxels:.3g}; "
-            "(half the free memory); use a larger voxel_size, a crop_box, a smaller depth_trunc or, where memory "
+            f"{np.round(lo, 3).tolist()}..{np.round(hi, 3).tolist()} exceeds max_voxels={max_voxels:.3g} "
+            f"({limit_source}); use a larger voxel_size, a crop_box, a smaller depth_trunc or, where memory "
             "allows, a larger max_voxels (ns-export atlasgs-mesh --max-voxels)"
         )
     with_color = all(f.rgb is not None for f in frames)

@@ -271,7 +271,7 @@ class AtlasGSModel(Model):
         if distributed.world_size() > 1:  # rank 0's estimate wins (RANSAC may differ between ranks)
             planes = self.structure.planes
             distributed.broadcast_(list(planes.parameters()) + list(planes.buffers()))
-            planes._mirror_flags()
+            planes.refresh_valid_flags()
             if distributed.any_rank(bool(report.get("reinitialised"))) and optimizer is not None:
                 optimizer.state.clear()
 

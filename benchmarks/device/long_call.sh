@@ -11,12 +11,8 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/gpu.tx
 args=$(python3 - "$method" "$steps" <<'PY'
 import shlex, sys
 sys.path.insert(0, "benchmarks")
-import compare_methods as c
-method, steps = sys.argv[1], int(sys.argv[2])
-m = c.METHODS[method]
-data = ["atlasgs-data"] if m[0] == "splatfacto" else c.scaled_schedule(steps)
-print(shlex.join([*m, "--data", ".device/scenes/full", "--max-num-iterations", str(steps), "--output-dir", "/tmp/long",
-                  *c.NO_EVAL, *data]))
+from compare_methods import ns_train_args
+print(shlex.join(ns_train_args(sys.argv[1], ".device/scenes/full", int(sys.argv[2]), "/tmp/long")))
 PY
 )
 stamp "$method, $steps steps: $args"
