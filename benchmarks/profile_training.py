@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Callable, Dict, List
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 
 
@@ -35,12 +36,16 @@ class PhaseClock:
         self.gpu_ms: Dict[str, float] = defaultdict(float)
         self.cpu_ms: Dict[str, float] = defaultdict(float)
         self.active = False
+        self.stack: List[str] = []
+        self.ops: Dict[str, int] = defaultdict(int)
+        """aten operators dispatched per innermost phase (each roughly one kernel launch on the GPU)."""
 
     @contextlib.contextmanager
     def phase(self, name: str):
         if not self.active:
             yield
             return
+        self.stack.append(name)
         start_cpu = time.perf_counter()
         if self.cuda:
             start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
@@ -52,6 +57,7 @@ class PhaseClock:
                 end.record()
                 self.pending.append((name, start, end))
             self.cpu_ms[name] += (time.perf_counter() - start_cpu) * 1e3
+            self.stack.pop()
 
     def flush(self) -> None:
         if self.cuda:
@@ -59,6 +65,21 @@ class PhaseClock:
             for name, start, end in self.pending:
                 self.gpu_ms[name] += start.elapsed_time(end)
         self.pending.clear()
+
+    def count_op(self) -> None:
+        self.ops[self.stack[-1] if self.stack else "outside phases"] += 1
+
+
+class OpCounter(TorchDispatchMode):
+    """Counts every aten operator dispatched while active (forward, backward and optimizer alike)."""
+
+    def __init__(self, clock: PhaseClock):
+        super().__init__()
+        self.clock = clock
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.clock.count_op()
+        return func(*args, **(kwargs or {}))
 
 
 def wrap(owner, attr: str, clock: PhaseClock, name: Callable[..., str] | str) -> None:
@@ -202,6 +223,7 @@ def main(argv: List[str] | None = None) -> None:
     ap.add_argument("--profiler-rows", type=int, default=25)
     ap.add_argument("--fps-frames", type=int, default=60)
     ap.add_argument("--dump-surfels", type=Path, default=None)
+    ap.add_argument("--count-steps", type=int, default=5, help="steps over which aten operators are counted per phase")
     args = ap.parse_args(argv[:split])
 
     from atlasgs_ns.bench.train_and_measure import setup_trainer
@@ -215,6 +237,14 @@ def main(argv: List[str] | None = None) -> None:
     instrument(trainer, clock)
     timed_seconds = run_steps(trainer, step, args.phase_steps, clock)
     step += args.phase_steps
+    ops_per_step: Dict[str, float] = {}
+    if args.count_steps:  # same phases, timings of these (slowed) steps discarded
+        timings = dict(clock.gpu_ms), dict(clock.cpu_ms)
+        with OpCounter(clock):
+            run_steps(trainer, step, args.count_steps, clock)
+        step += args.count_steps
+        clock.gpu_ms, clock.cpu_ms = (defaultdict(float, t) for t in timings)
+        ops_per_step = {k: round(v / args.count_steps, 1) for k, v in sorted(clock.ops.items(), key=lambda kv: -kv[1])}
     clock.active = False
     if cuda:
         torch.cuda.reset_peak_memory_stats()
@@ -240,6 +270,8 @@ def main(argv: List[str] | None = None) -> None:
         "peak_gpu_memory_gib_steady": round(peak, 3) if peak is not None else None,
         "anchors": int(getattr(model, "num_anchors", 0)),
         "phases": phases,
+        "aten_ops_per_step": ops_per_step,
+        "aten_ops_per_step_total": round(sum(ops_per_step.values()), 1),
         **{f"render_{k}": v for k, v in fps.items()},
         "dumped_surfels": dumped,
     }
@@ -253,6 +285,12 @@ def main(argv: List[str] | None = None) -> None:
     print("|---|---|---|")
     for name, v in phases.items():
         print(f"| {name} | {v['gpu_ms_per_step']} | {v['cpu_ms_per_step']} |")
+    if ops_per_step:
+        print(f"aten operators per step (innermost phase; ~ kernel launches): {result['aten_ops_per_step_total']}")
+        print("| phase | aten ops/step |")
+        print("|---|---|")
+        for name, count in ops_per_step.items():
+            print(f"| {name} | {count} |")
     if table:
         print(table)
 

@@ -3,7 +3,7 @@
 #   1. profile of atlasgs as configured now (PROFILE_ARGS: extra ns-train arguments, e.g. the seeding flags)
 #   2. profile of an older package (BEFORE=.device/OLD.tgz, a `git archive` of an earlier commit), same scene
 #   3. splatfacto trained alone for STEPS steps (s/1k steps, the 1.5x reference)
-# Usage: bash benchmarks/device/speed_call.sh SCENE PROFILE_STEPS SPLATFACTO_STEPS
+# Usage: bash benchmarks/device/speed_call.sh SCENE PROFILE_STEPS SPLATFACTO_STEPS   (PROFILE_TIMEOUT, SPLATFACTO_TIMEOUT: s)
 set -o pipefail
 scene=${1:?scene}; pstep=${2:-600}; ssteps=${3:-3000}
 t0=$(date +%s); stamp() { echo "[+$(( $(date +%s) - t0 )) s] $*"; }
@@ -11,7 +11,7 @@ source benchmarks/device/setup_env.sh > /tmp/setup_env.log 2>&1; tail -1 /tmp/se
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/gpu.txt
 profile() {  # name [extra ns-train args]
   name=$1; shift
-  timeout 170 python3 benchmarks/profile_training.py --steps $pstep --out $OUT/$name.json \
+  timeout ${PROFILE_TIMEOUT:-170} python3 benchmarks/profile_training.py --steps $pstep --out $OUT/$name.json \
     -- atlasgs --data $scene --output-dir /tmp/prof_runs --vis tensorboard "$@" > $OUT/$name.txt 2>&1
   grep -E "Traceback|Error" -A3 $OUT/$name.txt | head -8; grep -A24 "ms/step steady" $OUT/$name.txt | head -24
 }
@@ -23,7 +23,7 @@ if [ -n "$BEFORE" ]; then
   PYTHONPATH=/tmp/site_before:$PYTHONPATH profile profile_before
 fi
 stamp "splatfacto alone, $ssteps steps"
-timeout 150 python3 -m atlasgs_ns.bench.train_and_measure --out $OUT/splatfacto.json --train-views 0 -- splatfacto \
+timeout ${SPLATFACTO_TIMEOUT:-150} python3 -m atlasgs_ns.bench.train_and_measure --out $OUT/splatfacto.json --train-views 0 -- splatfacto \
   --data $scene --max-num-iterations $ssteps --output-dir /tmp/sf_runs --vis tensorboard --steps-per-eval-image 1000000 \
   --steps-per-eval-all-images 1000000 --steps-per-eval-batch 0 --steps-per-save 1000000 atlasgs-data \
   > $OUT/splatfacto.txt 2>&1
