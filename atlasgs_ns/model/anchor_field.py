@@ -9,6 +9,7 @@ import torch
 from jaxtyping import Bool, Float, Int
 from torch import Tensor, nn
 
+from atlasgs_ns.compiled import maybe_compiled
 from atlasgs_ns.model.decoders import SurfelDecoders
 
 
@@ -83,8 +84,16 @@ def new_anchor_rows(anchors: Float[Tensor, "B 3"], like: nn.ParameterDict, size:
 
 
 def frustum_anchor_mask(anchors: Float[Tensor, "A 3"], viewmat: Float[Tensor, "4 4"], K: Float[Tensor, "3 3"],
-                        width: int, height: int, near: float, margin: float = 0.15) -> Bool[Tensor, "A"]:
-    """Anchors in front of the camera whose projection lies in the image grown by `margin` per side."""
+                        width: int, height: int, near: float, margin: float = 0.15,
+                        compiled: bool = False) -> Bool[Tensor, "A"]:
+    """Anchors in front of the camera whose projection lies in the image grown by `margin` per side
+    (`compiled`: through torch.compile in training steps)."""
+    mask = maybe_compiled(_in_frustum, compiled, dynamic=True)
+    return mask(anchors, viewmat, K, float(width), float(height), float(near), float(margin))
+
+
+def _in_frustum(anchors: Float[Tensor, "A 3"], viewmat: Float[Tensor, "4 4"], K: Float[Tensor, "3 3"],
+                width: float, height: float, near: float, margin: float) -> Bool[Tensor, "A"]:
     cam = anchors @ viewmat[:3, :3].T + viewmat[:3, 3]
     z = cam[:, 2]
     in_front = z > near
@@ -95,38 +104,60 @@ def frustum_anchor_mask(anchors: Float[Tensor, "A 3"], viewmat: Float[Tensor, "4
     return in_front & (u > -mw) & (u < width + mw) & (v > -mh) & (v < height + mh)
 
 
+def decode_packed(anchors: Float[Tensor, "A 3"], geometry_features: Float[Tensor, "A F"],
+                  semantic_features: Float[Tensor, "A S"], offsets: Float[Tensor, "A K 3"], scaling: Float[Tensor, "A 5"],
+                  decoders: SurfelDecoders, anchor_ids: Int[Tensor, "V"], camera_center: Float[Tensor, "3"],
+                  with_semantics: bool = True) -> Float[Tensor, "V K D"]:
+    """Every attribute of the K surfels of each anchor in `anchor_ids`, packed along the last axis in the
+    order of PACKED_LAYOUT (one tensor, so the kept surfels are picked with one gather, forward and backward).
+    Takes the parameter tensors themselves, not their ParameterDict: anchor refinement replaces them, and a
+    compiled version must see new inputs, not new constants (which would recompile at every refinement)."""
+    rows = anchors[anchor_ids]
+    view = rows - camera_center
+    view_dirs = view / view.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    attrs = decoders(geometry_features[anchor_ids], semantic_features[anchor_ids], view_dirs,
+                     with_semantics=with_semantics)
+    scale = torch.exp(scaling[anchor_ids])  # [V, 5]: 3 offset scales, 2 base surfel scales
+    means = rows[:, None, :] + offsets[anchor_ids] * scale[:, None, :3]
+    scales = scale[:, None, 3:] * torch.sigmoid(attrs.scale_logits)
+    return torch.cat([means, attrs.quats, scales, attrs.opacity[..., None], attrs.colors, attrs.semantic_logits], -1)
+
+
+PACKED_LAYOUT = (("means", 3), ("quats", 4), ("scales", 2), ("opacities", 1), ("colors", 3))
+"""Channels of decode_packed before the semantic logits (the rest)."""
+OPACITY_CHANNEL = sum(width for _, width in PACKED_LAYOUT[:3])
+
+
 def decode_surfels(params: nn.ParameterDict, decoders: SurfelDecoders, camera_center: Float[Tensor, "3"],
-                   selected: Optional[Bool[Tensor, "A"]] = None, with_semantics: bool = True) -> Surfels:
-    """Decodes the surfels of the selected anchors for one viewpoint."""
+                   selected: Optional[Bool[Tensor, "A"]] = None, with_semantics: bool = True,
+                   compiled: bool = False) -> Surfels:
+    """Decodes the surfels of the selected anchors for one viewpoint (`compiled`: the decoding of training
+    steps through torch.compile, same values up to float rounding)."""
     anchor_ids = torch.arange(params["anchors"].shape[0], device=params["anchors"].device)
     if selected is not None:
         anchor_ids = anchor_ids[selected]
-    anchors = params["anchors"][anchor_ids]
-    features = params["geometry_features"][anchor_ids]
-    view = anchors - camera_center
-    view_dirs = view / view.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-    attrs = decoders(features, params["semantic_features"][anchor_ids], view_dirs, with_semantics=with_semantics)
-
-    scaling = torch.exp(params["scaling"][anchor_ids])  # [A', 5]
+    decode = maybe_compiled(decode_packed, compiled, dynamic=True)
+    packed = decode(params["anchors"], params["geometry_features"], params["semantic_features"], params["offsets"],
+                    params["scaling"], decoders, anchor_ids, camera_center, with_semantics)
     k = decoders.k
-    means = anchors[:, None, :] + params["offsets"][anchor_ids] * scaling[:, None, :3]
-    scales = scaling[:, None, 3:] * torch.sigmoid(attrs.scale_logits)
-    slot = anchor_ids[:, None] * k + torch.arange(k, device=anchor_ids.device)[None, :]
-    # Scaffold-GS: only surfels with positive opacity exist. One nonzero (one host sync) for all eight
-    # attributes, where boolean indexing each would sync eight times; same row-major order.
-    kept = (attrs.opacity > 0.0).reshape(-1).nonzero().squeeze(1)
-
-    def pick(values: Tensor) -> Tensor:  # [A', K, ...] -> [N, ...]
-        return values.reshape(-1, *values.shape[2:]).index_select(0, kept)
-
+    # Scaffold-GS: only surfels with positive opacity exist. One nonzero (one host sync) and one gather for
+    # every attribute; same row-major (anchor, k) order as boolean indexing.
+    flat = packed.reshape(-1, packed.shape[-1])
+    kept = (flat[:, OPACITY_CHANNEL] > 0.0).nonzero().squeeze(1)
+    picked = flat.index_select(0, kept)
+    fields, start = {}, 0
+    for name, width in PACKED_LAYOUT:
+        fields[name] = picked[:, start : start + width]
+        start += width
+    kept_anchor = anchor_ids.index_select(0, kept // k)
     return Surfels(
-        means=pick(means),
-        quats=pick(attrs.quats),
-        scales=pick(scales),
-        opacities=pick(attrs.opacity),
-        colors=pick(attrs.colors),
-        semantic_logits=pick(attrs.semantic_logits),
-        anchor_index=pick(anchor_ids[:, None].expand(-1, k)),
-        slot_index=pick(slot),
+        means=fields["means"],
+        quats=fields["quats"],
+        scales=fields["scales"],
+        opacities=fields["opacities"][:, 0],
+        colors=fields["colors"],
+        semantic_logits=picked[:, start:],
+        anchor_index=kept_anchor,
+        slot_index=kept_anchor * k + kept % k,
         decoded_anchor_ids=anchor_ids,
     )

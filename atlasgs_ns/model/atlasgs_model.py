@@ -74,6 +74,10 @@ class AtlasGSModelConfig(ModelConfig):
     """gsplat only: "merged" carries the semantic gradient in the main pass (one backward instead of two)."""
     near_plane: float = 0.01
     background_color: Literal["black", "white", "random"] = "random"
+    compile_surfel_math: bool = False
+    """torch.compile the per-surfel and per-pixel math of a training step around the rasterizer kernels
+    (decoding, ray-transform preparation, depth/normal finish, structure terms): the step is bound by the
+    host launching small kernels. Compiles during the first steps; needs a C++/Triton toolchain."""
     frustum_margin: float = 0.15
     """Decode only anchors projecting inside the image grown by this fraction per side."""
     seed: int = 0
@@ -184,17 +188,19 @@ class AtlasGSModel(Model):
         if not isinstance(camera, Cameras):
             raise TypeError("AtlasGSModel renders nerfstudio Cameras, not ray bundles")
         cam = to_surfel_camera(camera.to(self.device))
+        compiled = self.config.compile_surfel_math
         selected = frustum_anchor_mask(self.anchor_params["anchors"], cam.viewmat, cam.K, cam.width, cam.height,
-                                       self.config.near_plane, self.config.frustum_margin)
+                                       self.config.near_plane, self.config.frustum_margin, compiled=compiled)
         centre = camera.camera_to_worlds.reshape(3, 4)[:, 3].to(self.device)
-        surfels = decode_surfels(self.anchor_params, self.decoders, centre, selected)
+        surfels = decode_surfels(self.anchor_params, self.decoders, centre, selected, compiled=compiled)
         background = self._background(self.device)
         semantic_probs = torch.softmax(surfels.semantic_logits, dim=-1)
         out = rasterize_surfels(
             surfels.means, surfels.quats, surfels.scales, surfels.opacities, surfels.colors, cam,
             near=self.config.near_plane, background=background, backend=self.config.rasterizer_backend,
             detached_features=semantic_probs, need_median=not self.training,
-            need_distortion=not self.training or self._distortion_active(), **self._backend_options(),
+            need_distortion=not self.training or self._distortion_active(), compiled=compiled,
+            **self._backend_options(),
         )
         alpha = out.alpha
         semantics = out.detached_features
@@ -323,11 +329,13 @@ class AtlasGSModel(Model):
         if weight <= 0:
             return out
         if terms.active_3d(self.step):
-            l3d = terms.loss_3d(outputs["surfel_means"], outputs["surfel_quats"], outputs["surfel_semantic_probs"])
+            l3d = terms.loss_3d(outputs["surfel_means"], outputs["surfel_quats"], outputs["surfel_semantic_probs"],
+                                compiled=self.config.compile_surfel_math)
             if l3d is not None:
                 out["structure_3d_loss"] = weight * l3d
         if terms.active_2d(self.step):
-            l2d = terms.loss_2d(outputs["world_to_camera_rotation"], outputs["depth_normals"], outputs["semantics_probs"])
+            l2d = terms.loss_2d(outputs["world_to_camera_rotation"], outputs["depth_normals"], outputs["semantics_probs"],
+                                compiled=self.config.compile_surfel_math)
             if l2d is not None:
                 out["structure_2d_loss"] = weight * l2d
         return out

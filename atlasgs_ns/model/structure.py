@@ -15,9 +15,10 @@ from torch import Tensor
 
 from atlasgs_ns.atlanta.frames import planes_to_original
 from atlasgs_ns.atlanta.init import PlaneInitConfig, init_from_sfm, maybe_reinitialise, vote_labels_from_observations
-from atlasgs_ns.atlanta.losses import indicator_structure_loss_3d, structure_loss_2d
+from atlasgs_ns.atlanta.losses import indicator_structure_loss_3d, structure_loss_2d, structure_loss_3d
 from atlasgs_ns.atlanta.planes import PlaneIndicators
 from atlasgs_ns.atlanta.wall_directions import estimate_wall_directions, to_tensor, wall_direction_loss
+from atlasgs_ns.compiled import maybe_compiled
 from atlasgs_ns.data import contract
 from atlasgs_ns.data.resize import resize_labels
 from atlasgs_ns.render.projection import quat_to_rotmat
@@ -128,20 +129,39 @@ class StructureTerms:
                       + (" -> re-initialised" if report["reinitialised"] else ""))
         return report
 
-    def loss_3d(self, means: Tensor, quats: Tensor, probs: Tensor) -> Optional[Tensor]:
-        normals = surfel_normals_world(quats)
-        terms = indicator_structure_loss_3d(self.planes, means, normals, probs.detach(), length_unit=self.scale)
-        if terms is None:
+    def loss_3d(self, means: Tensor, quats: Tensor, probs: Tensor, compiled: bool = False) -> Optional[Tensor]:
+        """L_3D over the surfels (None while gravity is invalid); `compiled`: through torch.compile in training."""
+        planes = self.planes
+        if not planes.gravity_ok:
             return None
-        total = terms["total"]
         if self.config.wall_direction_weight > 0 and self.wall_directions is not None:
-            total = total + self.config.wall_direction_weight * wall_direction_loss(
+            normals = surfel_normals_world(quats)
+            terms = indicator_structure_loss_3d(planes, means, normals, probs.detach(), length_unit=self.scale)
+            return terms["total"] + self.config.wall_direction_weight * wall_direction_loss(
                 normals, probs.detach(), self.wall_directions.to(normals))
-        return total
+        total = maybe_compiled(structure_3d_total, compiled, dynamic=True)
+        return total(planes.gravity_raw, planes.floor_offset if planes.floor_ok else None,
+                     planes.ceiling_offset if planes.ceiling_ok else None, means, quats, probs, self.scale)
 
-    def loss_2d(self, world_to_camera_rotation: Tensor, depth_normals: Tensor, pixel_probs: Tensor) -> Optional[Tensor]:
+    def loss_2d(self, world_to_camera_rotation: Tensor, depth_normals: Tensor, pixel_probs: Tensor,
+                compiled: bool = False) -> Optional[Tensor]:
         if not self.planes.gravity_ok:
             return None
-        probs = pixel_probs.detach()
-        probs = probs / probs.sum(-1, keepdim=True).clamp_min(1e-6)
-        return structure_loss_2d(self.planes.gravity, world_to_camera_rotation, depth_normals, probs)["total"]
+        total = maybe_compiled(structure_2d_total, compiled, dynamic=False)
+        return total(self.planes.gravity_raw, world_to_camera_rotation, depth_normals, pixel_probs)
+
+
+def structure_3d_total(gravity_raw: Float[Tensor, "3"], floor_offset: Optional[Tensor], ceiling_offset: Optional[Tensor],
+                       means: Float[Tensor, "N 3"], quats: Float[Tensor, "N 4"], probs: Float[Tensor, "N 4"],
+                       length_unit: float) -> Tensor:
+    """L_3D of the surfels against the planes (None offsets: term left out); tensors only, to be compiled."""
+    return structure_loss_3d(F.normalize(gravity_raw, dim=0), floor_offset, ceiling_offset, means,
+                             surfel_normals_world(quats), probs.detach(), length_unit=length_unit)["total"]
+
+
+def structure_2d_total(gravity_raw: Float[Tensor, "3"], world_to_camera_rotation: Float[Tensor, "3 3"],
+                       depth_normals: Float[Tensor, "H W 3"], pixel_probs: Float[Tensor, "H W 4"]) -> Tensor:
+    """L_2D of one image with the rendered class probabilities renormalised per pixel; tensors only."""
+    probs = pixel_probs.detach()
+    probs = probs / probs.sum(-1, keepdim=True).clamp_min(1e-6)
+    return structure_loss_2d(F.normalize(gravity_raw, dim=0), world_to_camera_rotation, depth_normals, probs)["total"]

@@ -27,6 +27,8 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
+from atlasgs_ns.compiled import maybe_compiled
+
 from .projection import TILE_SIZE, homography_and_inverse_depth, perturb_centre
 from .types import RawRender
 
@@ -58,6 +60,26 @@ def ids_from_median_channel(median: Float[Tensor, "H W 1"]) -> Tensor:
     return torch.round(median[..., 0]).long() - 1
 
 
+def main_pass_inputs(
+    ray_transforms: Float[Tensor, "N 3 3"],
+    densify: Float[Tensor, "N 2"],
+    features: Float[Tensor, "N C"],
+    depths: Float[Tensor, "N"],
+    merged_features: Optional[Float[Tensor, "N E"]],
+) -> tuple:
+    """(ray transforms carrying the densification perturbation, per-surfel inverse-depth planes, packed
+    channels of the main pass): the per-surfel math between projection and rasterization, a function of
+    tensors alone so that training steps can run it compiled."""
+    T = perturb_centre(ray_transforms, densify)
+    _, inv_depth = homography_and_inverse_depth(T)
+    main = [features, inv_depth]
+    if merged_features is not None:
+        # Channels of value exactly 0 whose gradient is w_i * dL/dC: the detached-weight gradient of the
+        # semantics, riding on the main pass's backward; with zero values they add nothing to the geometry.
+        main.append(merged_features - merged_features.detach())
+    return T, inv_depth, pack_channels(torch.cat(main, dim=-1), depths)
+
+
 def rasterize_gsplat(
     means: Float[Tensor, "N 3"],
     quats: Float[Tensor, "N 4"],
@@ -75,6 +97,7 @@ def rasterize_gsplat(
     need_median: bool = True,
     radius_clip: float = 0.0,
     detached_mode: str = "separate",
+    compiled: bool = False,
 ) -> RawRender:
     from gsplat.cuda._wrapper import (
         fully_fused_projection_2dgs,
@@ -101,8 +124,6 @@ def rasterize_gsplat(
     offsets = isect_offset_encode(isect_ids, 1, tiles_x, tiles_y)
 
     densify = torch.zeros(N, 2, dtype=f32, device=means.device, requires_grad=torch.is_grad_enabled())
-    T = perturb_centre(ray_transforms[0], densify)
-    _, inv_depth = homography_and_inverse_depth(T)
     dummy = torch.zeros(1, N, 2, dtype=f32, device=means.device)
 
     def run(colors: Tensor, geometry_grad: bool, distloss: bool):
@@ -116,12 +137,8 @@ def rasterize_gsplat(
         raise ValueError(f"gsplat backend: detached_mode must be 'separate' or 'merged', got {detached_mode!r}")
     merged = detached_features is not None and detached_mode == "merged" and torch.is_grad_enabled()
     det = None if detached_features is None else detached_features.to(f32)
-    main = [features, inv_depth]
-    if merged:
-        # Channels of value exactly 0 whose gradient is w_i * dL/dC: the detached-weight gradient of the
-        # semantics, riding on the main pass's backward; with zero values they add nothing to the geometry.
-        main.append(det - det.detach())
-    colors = pack_channels(torch.cat(main, dim=-1), depths[0])
+    prepare = maybe_compiled(main_pass_inputs, compiled, dynamic=True)
+    T, inv_depth, colors = prepare(ray_transforms[0], densify, features, depths[0], det if merged else None)
     render, alpha, render_normals, distort, _ = run(colors, True, need_distortion)
     render, alpha, render_normals = render[0], alpha[0], render_normals[0]
 

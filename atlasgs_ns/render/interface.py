@@ -8,6 +8,8 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
+from atlasgs_ns.compiled import maybe_compiled
+
 from .depth_normals import normals_from_depth
 from .projection import pixel_grid
 from .types import RawRender, SurfelCamera, SurfelRenderOutput
@@ -62,40 +64,58 @@ def resolve_backend(backend: Backend, device: torch.device) -> str:
     return backend
 
 
+def finish_pixels(
+    alpha: Float[Tensor, "H W 1"],
+    inverse_depth_coeffs: Float[Tensor, "H W 3"],
+    features: Float[Tensor, "H W C"],
+    background: Optional[Float[Tensor, "C"]],
+    K: Float[Tensor, "3 3"],
+    need_normals_from_depth: bool,
+) -> tuple:
+    """Per-pixel (features + background, depth, inverse depth, normals from depth or None): the tensor math of
+    finish_render, a function of tensors alone so that training steps can run it compiled."""
+    H, W = alpha.shape[:2]
+    P = pixel_grid(H, W, alpha)
+    inv_sum = (inverse_depth_coeffs * P).sum(-1, keepdim=True)
+    has = inv_sum > 1e-12
+    depth = torch.where(has, alpha / torch.where(has, inv_sum, torch.ones_like(inv_sum)), torch.zeros_like(alpha))
+    if background is not None:
+        features = features + background.to(features) * (1.0 - alpha)
+    n_depth = normals_from_depth(depth, K.to(alpha)) if need_normals_from_depth else None
+    return features, depth, inv_sum, n_depth
+
+
+def median_depth(raw: RawRender, like: Float[Tensor, "H W 1"]) -> Float[Tensor, "H W 1"]:
+    """Intersection depth of each pixel's median surfel (0 where none; zeros without a median pass)."""
+    median = torch.zeros_like(like)
+    if raw.median_ids is None:
+        return median
+    ids = raw.median_ids
+    hit = ids >= 0
+    P = pixel_grid(like.shape[0], like.shape[1], like)
+    r = raw.inverse_depth_per_surfel[ids.clamp_min(0)]  # [H, W, 3]
+    inv = (r * P).sum(-1, keepdim=True)
+    ok = hit[..., None] & (inv > 0)
+    return torch.where(ok, 1.0 / torch.where(ok, inv, torch.ones_like(inv)), median)
+
+
 def finish_render(
     raw: RawRender,
     camera: SurfelCamera,
     background: Optional[Float[Tensor, "C"]],
     need_normals_from_depth: bool,
     backend: str,
+    compiled: bool = False,
 ) -> SurfelRenderOutput:
     """Per-pixel post-processing shared by both backends (so their outputs mean the same)."""
-    H, W = camera.height, camera.width
-    alpha = raw.alpha
-    P = pixel_grid(H, W, alpha)
-    inv_sum = (raw.inverse_depth_coeffs * P).sum(-1, keepdim=True)
-    has = inv_sum > 1e-12
-    depth = torch.where(has, alpha / torch.where(has, inv_sum, torch.ones_like(inv_sum)), torch.zeros_like(alpha))
-
-    median = torch.zeros_like(alpha)
-    if raw.median_ids is not None:
-        ids = raw.median_ids
-        hit = ids >= 0
-        r = raw.inverse_depth_per_surfel[ids.clamp_min(0)]  # [H, W, 3]
-        inv = (r * P).sum(-1, keepdim=True)
-        ok = hit[..., None] & (inv > 0)
-        median = torch.where(ok, 1.0 / torch.where(ok, inv, torch.ones_like(inv)), median)
-
-    features = raw.features
-    if background is not None:
-        features = features + background.to(features) * (1.0 - alpha)
-    K = camera.K.to(alpha)
-    n_depth = normals_from_depth(depth, K) if need_normals_from_depth else None
+    finish = maybe_compiled(finish_pixels, compiled, dynamic=False)
+    features, depth, inv_sum, n_depth = finish(raw.alpha, raw.inverse_depth_coeffs, raw.features, background,
+                                               camera.K, need_normals_from_depth)
     return SurfelRenderOutput(
         features=features,
-        alpha=alpha,
+        alpha=raw.alpha,
         depth=depth,
-        depth_median=median,
+        depth_median=median_depth(raw, raw.alpha),
         normals=raw.normals,
         normals_from_depth=n_depth,
         distortion=raw.distortion,
@@ -124,6 +144,7 @@ def rasterize_surfels(
     need_normals_from_depth: bool = True,
     need_distortion: bool = True,
     need_median: bool = True,
+    compiled: bool = False,
     **backend_options,
 ) -> SurfelRenderOutput:
     """Render 2D Gaussian surfels from one camera; every output is differentiable w.r.t. every input.
@@ -141,6 +162,8 @@ def rasterize_surfels(
         need_normals_from_depth / need_distortion / need_median: skip outputs you do not use
             (they come back as None / None / zeros). On gsplat, the median needs a second
             forward-only pass and distortion is free; on torch distortion costs a little.
+        compiled: run the per-surfel and per-pixel math around the kernels through torch.compile in
+            training steps (gsplat: the ray-transform and channel preparation; both: finish_render).
         backend_options: torch: chunk (surfels per tile and step, default 64), radius_clip;
             gsplat: radius_clip, detached_mode ("separate" or "merged": detached-feature gradients
             carried by the main pass, one backward instead of two; same values and gradients).
@@ -164,7 +187,7 @@ def rasterize_surfels(
     else:
         from .gsplat_backend import rasterize_gsplat
 
-        raw = rasterize_gsplat(**common, need_median=need_median, **backend_options)
+        raw = rasterize_gsplat(**common, need_median=need_median, compiled=compiled, **backend_options)
     if not need_median:
         raw.median_ids = None
-    return finish_render(raw, camera, background, need_normals_from_depth, name)
+    return finish_render(raw, camera, background, need_normals_from_depth, name, compiled=compiled)
