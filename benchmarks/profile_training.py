@@ -71,7 +71,8 @@ class PhaseClock:
 
 
 class OpCounter(TorchDispatchMode):
-    """Counts every aten operator dispatched while active (forward, backward and optimizer alike)."""
+    """Counts every aten operator dispatched while active (forward, backward and optimizer alike). torch.compile'd
+    functions run eagerly under a dispatch mode, so the counts are those of the eager step."""
 
     def __init__(self, clock: PhaseClock):
         super().__init__()
