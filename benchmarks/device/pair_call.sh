@@ -2,7 +2,8 @@
 # splatfacto and atlasgs trained one after the other, each alone on the GPU, for the same STEPS (atlasgs with
 # the paper's schedule scaled to STEPS) in one call: s / 1k steps, anchors / Gaussians, peak memory, test PSNR.
 # If the atlasgs run fails (e.g. torch.compile on this machine), it is rerun once with compile_surfel_math off
-# in the time left. No export. Usage: bash benchmarks/device/pair_call.sh STEPS [TIMEOUT_S]
+# in the time left (if 200 s remain). No export. ORDER=atlasgs-first trains atlasgs first (default: splatfacto).
+# Usage: bash benchmarks/device/pair_call.sh STEPS [TIMEOUT_S]
 set -o pipefail
 steps=${1:?steps}; limit=${2:-580}
 t0=$(date +%s); stamp() { echo "[+$(( $(date +%s) - t0 )) s] $*"; }
@@ -27,7 +28,9 @@ PY
   grep -E "seconds_per_1k|train_seconds|test_psnr|anchors|gaussians|peak" $OUT/$tag.json 2>/dev/null
   return $rc
 }
-train splatfacto splatfacto
-train atlasgs atlasgs || { stamp "atlasgs failed: rerun without compile_surfel_math"; \
-  train atlasgs atlasgs_eager --pipeline.model.compile-surfel-math False; }
+if [ "${ORDER:-splatfacto-first}" = atlasgs-first ]; then train atlasgs atlasgs; rc=$?; train splatfacto splatfacto
+else train splatfacto splatfacto; train atlasgs atlasgs; rc=$?; fi
+if [ $rc -ne 0 ] && [ $(left) -gt 200 ]; then
+  stamp "atlasgs failed: rerun without compile_surfel_math"; train atlasgs atlasgs_eager --pipeline.model.compile-surfel-math False
+fi
 stamp done
