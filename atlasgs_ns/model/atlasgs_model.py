@@ -77,7 +77,8 @@ class AtlasGSModelConfig(ModelConfig):
     compile_surfel_math: bool = False
     """torch.compile the per-surfel and per-pixel math of a training step around the rasterizer kernels
     (decoding, ray-transform preparation, depth/normal finish, structure terms): the step is bound by the
-    host launching small kernels. Compiles during the first steps; needs a C++/Triton toolchain."""
+    host launching small kernels. Compiles during the first steps; needs a C++/Triton toolchain. Off in the
+    presets until measured on the GPU."""
     frustum_margin: float = 0.15
     """Decode only anchors projecting inside the image grown by this fraction per side."""
     seed: int = 0
