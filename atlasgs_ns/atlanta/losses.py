@@ -112,8 +112,4 @@ def indicator_structure_loss_3d(
     floor / ceiling plane terms left out while their planes are invalid."""
     if not indicators.gravity_ok:
         return None
-    return structure_loss_3d(
-        indicators.gravity, indicators.floor_offset if indicators.floor_ok else None,
-        indicators.ceiling_offset if indicators.ceiling_ok else None, means, normals, probs,
-        length_unit=length_unit,
-    )
+    return structure_loss_3d(indicators.gravity, *indicators.valid_offsets(), means, normals, probs, length_unit=length_unit)

@@ -65,6 +65,10 @@ class PlaneIndicators(nn.Module):
     def ceiling_ok(self) -> bool:
         return self.has_ceiling and self._valid["gravity"] and self._valid["ceiling"]
 
+    def valid_offsets(self) -> tuple:
+        """(floor offset, ceiling offset), each None while its plane is invalid (its term is then left out)."""
+        return (self.floor_offset if self.floor_ok else None, self.ceiling_offset if self.ceiling_ok else None)
+
     def param_groups(self) -> Dict[str, List[nn.Parameter]]:
         params = [self.gravity_raw, self.floor_offset]
         if self.ceiling_offset is not None:

@@ -15,7 +15,7 @@ from torch import Tensor
 
 from atlasgs_ns.atlanta.frames import planes_to_original
 from atlasgs_ns.atlanta.init import PlaneInitConfig, init_from_sfm, maybe_reinitialise, vote_labels_from_observations
-from atlasgs_ns.atlanta.losses import indicator_structure_loss_3d, structure_loss_2d, structure_loss_3d
+from atlasgs_ns.atlanta.losses import structure_loss_2d, structure_loss_3d
 from atlasgs_ns.atlanta.planes import PlaneIndicators
 from atlasgs_ns.atlanta.wall_directions import estimate_wall_directions, to_tensor, wall_direction_loss
 from atlasgs_ns.compiled import maybe_compiled
@@ -134,14 +134,13 @@ class StructureTerms:
         planes = self.planes
         if not planes.gravity_ok:
             return None
+        total = maybe_compiled(structure_3d_total, compiled, dynamic=True)(
+            planes.gravity_raw, *planes.valid_offsets(), means, quats, probs, self.scale)
         if self.config.wall_direction_weight > 0 and self.wall_directions is not None:
             normals = surfel_normals_world(quats)
-            terms = indicator_structure_loss_3d(planes, means, normals, probs.detach(), length_unit=self.scale)
-            return terms["total"] + self.config.wall_direction_weight * wall_direction_loss(
+            total = total + self.config.wall_direction_weight * wall_direction_loss(
                 normals, probs.detach(), self.wall_directions.to(normals))
-        total = maybe_compiled(structure_3d_total, compiled, dynamic=True)
-        return total(planes.gravity_raw, planes.floor_offset if planes.floor_ok else None,
-                     planes.ceiling_offset if planes.ceiling_ok else None, means, quats, probs, self.scale)
+        return total
 
     def loss_2d(self, world_to_camera_rotation: Tensor, depth_normals: Tensor, pixel_probs: Tensor,
                 compiled: bool = False) -> Optional[Tensor]:
