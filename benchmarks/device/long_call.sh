@@ -8,16 +8,8 @@ method=${1:?method}; steps=${2:?steps}; limit=${3:-560}
 t0=$(date +%s); stamp() { echo "[+$(( $(date +%s) - t0 )) s] $*"; }
 source benchmarks/device/setup_env.sh > /tmp/setup_env.log 2>&1; tail -1 /tmp/setup_env.log
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/gpu.txt
-args=$(python3 - "$method" "$steps" <<'PY'
-import shlex, sys
-sys.path.insert(0, "benchmarks")
-from compare_methods import ns_train_args
-print(shlex.join(ns_train_args(sys.argv[1], ".device/scenes/full", int(sys.argv[2]), "/tmp/long")))
-PY
-)
-stamp "$method, $steps steps: $args"
-timeout $(( limit - ($(date +%s) - t0) )) python3 -m atlasgs_ns.bench.train_and_measure --out $OUT/$method.$steps.json \
-  --train-views 8 -- $args > $OUT/$method.$steps.log 2>&1
-grep -E "Traceback|Error" -A3 $OUT/$method.$steps.log | head -8
+source benchmarks/device/train_alone.sh
+stamp "$method alone"
+train_alone $method $method.$steps $steps $(( limit - ($(date +%s) - t0) )) 8
 cat $OUT/$method.$steps.json 2>/dev/null
 stamp done

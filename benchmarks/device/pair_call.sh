@@ -10,24 +10,8 @@ t0=$(date +%s); stamp() { echo "[+$(( $(date +%s) - t0 )) s] $*"; }
 left() { echo $(( limit - ($(date +%s) - t0) )); }
 source benchmarks/device/setup_env.sh > /tmp/setup_env.log 2>&1; tail -1 /tmp/setup_env.log
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/gpu.txt
-train() {  # name out_tag [extra ns-train args before the dataparser]
-  local name=$1 tag=$2; shift 2
-  local args
-  args=$(python3 - "$name" "$steps" "$@" <<'PY'
-import shlex, sys
-sys.path.insert(0, "benchmarks")
-from compare_methods import ns_train_args
-print(shlex.join(ns_train_args(sys.argv[1], ".device/scenes/full", int(sys.argv[2]), "/tmp/pair", sys.argv[3:])))
-PY
-)
-  stamp "$tag, $steps steps: $args"
-  timeout $(( $(left) - 5 )) python3 -m atlasgs_ns.bench.train_and_measure --out $OUT/$tag.json --train-views 8 -- $args \
-    > $OUT/$tag.log 2>&1
-  local rc=$?
-  grep -E "Traceback|Error" -A3 $OUT/$tag.log | head -8
-  grep -E "seconds_per_1k|train_seconds|test_psnr|anchors|gaussians|peak" $OUT/$tag.json 2>/dev/null
-  return $rc
-}
+source benchmarks/device/train_alone.sh
+train() { stamp "$2"; train_alone $1 $2 $steps $(( $(left) - 5 )) 8 "${@:3}"; }  # name tag [extra ns-train args]
 if [ "${ORDER:-splatfacto-first}" = atlasgs-first ]; then train atlasgs atlasgs; rc=$?; train splatfacto splatfacto
 else train splatfacto splatfacto; train atlasgs atlasgs; rc=$?; fi
 if [ $rc -ne 0 ] && [ $(left) -gt 200 ]; then

@@ -23,9 +23,6 @@ if [ -n "$BEFORE" ]; then
   PYTHONPATH=/tmp/site_before:$PYTHONPATH profile profile_before
 fi
 stamp "splatfacto alone, $ssteps steps"
-timeout ${SPLATFACTO_TIMEOUT:-150} python3 -m atlasgs_ns.bench.train_and_measure --out $OUT/splatfacto.json --train-views 0 -- splatfacto \
-  --data $scene --max-num-iterations $ssteps --output-dir /tmp/sf_runs --vis tensorboard --steps-per-eval-image 1000000 \
-  --steps-per-eval-all-images 1000000 --steps-per-eval-batch 0 --steps-per-save 1000000 atlasgs-data \
-  > $OUT/splatfacto.txt 2>&1
-grep -E "seconds_per_1k|test_psnr|gaussians|peak" $OUT/splatfacto.json
+source benchmarks/device/train_alone.sh
+SCENE=$scene train_alone splatfacto splatfacto $ssteps ${SPLATFACTO_TIMEOUT:-150} 0
 stamp done
