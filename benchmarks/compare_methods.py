@@ -33,6 +33,7 @@ METHODS = {
     "atlasgs-seeded-no-structure": ["atlasgs", *SEEDED, "--pipeline.model.structure.enabled", "False"],
     "atlasgs-seeded-10cm": ["atlasgs", *SEEDED, "--pipeline.datamanager.dataparser.depth-seed-cell-m", "0.1"],
     "atlasgs-voxel-growth-scale": ["atlasgs", "--pipeline.model.growth.level-scaling", "False"],
+    "atlasgs-compiled": ["atlasgs", "--pipeline.model.compile-surfel-math", "True"],  # issue 7's A/B
     "splatfacto": ["splatfacto"],
 }
 PAPER_STEPS = 40000
