@@ -14,5 +14,7 @@ source benchmarks/device/train_alone.sh
 for method in ${METHODS:-splatfacto atlasgs}; do
   stamp "$method"; train_alone $method $method $steps $(( $(left) - 5 )) 8 || stamp "$method: exit status $?"
 done
-grep -hE "^ *[0-9]+ +\(" $OUT/*.log 2>/dev/null | tail -3  # the last step-rate lines of the trainer, for a cut-off run
+for log in $OUT/*.log; do  # the trainer's last step-rate line of each run (a cut-off run has no JSON)
+  echo "$(basename $log): $(grep -aE "^ *[0-9]+ +\(" $log | tail -1 | tr -s ' ')"
+done
 stamp done
