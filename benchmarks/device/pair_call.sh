@@ -15,6 +15,6 @@ for method in ${METHODS:-splatfacto atlasgs}; do
   stamp "$method"; train_alone $method $method $steps $(( $(left) - 5 )) 8 || stamp "$method: exit status $?"
 done
 for log in $OUT/*.log; do  # the trainer's last step-rate line of each run (a cut-off run has no JSON)
-  echo "$(basename $log): $(grep -aE "^ *[0-9]+ +\(" $log | tail -1 | tr -s ' ')"
+  echo "$(basename $log): $(grep -aE "^ *[0-9]+ +\(.*ms" $log | tail -1 | tr -s ' ')"
 done
 stamp done
