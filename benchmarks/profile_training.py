@@ -160,29 +160,6 @@ def run_steps(trainer, first: int, count: int, clock: PhaseClock | None = None) 
 
 
 @torch.no_grad()
-def measure_fps(pipeline, frames: int) -> Dict[str, float]:
-    pipeline.eval()
-    dataset = pipeline.datamanager.train_dataset
-    cuda = torch.cuda.is_available()
-    times = []
-    for index in range(min(frames, len(dataset)) + 1):
-        camera = dataset.cameras[index % len(dataset) : index % len(dataset) + 1].to(pipeline.device)
-        if cuda:
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        pipeline.model.get_outputs_for_camera(camera)
-        if cuda:
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - t0)
-    times = times[1:]  # first frame warms up
-    pipeline.train()
-    width, height = int(dataset.cameras.width[0]), int(dataset.cameras.height[0])
-    mean = sum(times) / len(times)
-    return {"fps": round(1.0 / mean, 1), "ms_per_frame": round(1e3 * mean, 2), "frames": len(times),
-            "resolution": f"{width}x{height}"}
-
-
-@torch.no_grad()
 def dump_surfels(pipeline, path: Path) -> int:
     from atlasgs_ns.model.anchor_field import decode_surfels, frustum_anchor_mask
     from atlasgs_ns.model.cameras import to_surfel_camera
@@ -227,6 +204,7 @@ def main(argv: List[str] | None = None) -> None:
     ap.add_argument("--count-steps", type=int, default=5, help="steps over which aten operators are counted per phase")
     args = ap.parse_args(argv[:split])
 
+    from atlasgs_ns.bench.render_speed import measure_fps
     from atlasgs_ns.bench.train_and_measure import setup_trainer
 
     config, trainer = setup_trainer(argv[split + 1 :], save_config=False)

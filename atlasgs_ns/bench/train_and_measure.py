@@ -1,5 +1,6 @@
 """Train any nerfstudio method in-process and measure it: wall time, time per 1k steps, peak GPU memory,
-final Gaussian/anchor count and test-view PSNR/SSIM computed identically for every method.
+final Gaussian/anchor count, test-view PSNR/SSIM computed identically for every method and the rendering speed
+of whole training views (`--fps-frames`, as a viewer renders them).
 
     python -m atlasgs_ns.bench.train_and_measure --out RESULT.json -- splatfacto --data SCENE ... atlasgs-data
 
@@ -97,6 +98,7 @@ def main(argv: List[str] | None = None) -> Dict:
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--train-views", type=int, default=8, help="training views scored after training (0 = none)")
+    parser.add_argument("--fps-frames", type=int, default=30, help="frames timed for the render FPS (0 = none)")
     parser.add_argument("--render-dir", type=Path, default=None, help="save a few test/train renders here")
     args = parser.parse_args(argv[:split])
 
@@ -122,6 +124,10 @@ def main(argv: List[str] | None = None) -> Dict:
         **_count_primitives(trainer.pipeline.model),
         **evaluate_views(trainer.pipeline, "test", render_dir=args.render_dir),
     }
+    if args.fps_frames > 0:
+        from atlasgs_ns.bench.render_speed import measure_fps
+
+        result.update({f"render_{k}": v for k, v in measure_fps(trainer.pipeline, args.fps_frames).items()})
     if args.train_views > 0:
         result.update(evaluate_views(trainer.pipeline, "train", args.train_views, render_dir=args.render_dir))
     from atlasgs_ns.eval.eval_mesh import write_json_atomic

@@ -18,6 +18,6 @@ PY
     > $OUT/$tag.log 2>&1
   local rc=$?
   grep -E "Traceback|Error" -A3 $OUT/$tag.log | head -8
-  grep -E "seconds_per_1k|train_seconds|test_psnr|anchors|gaussians|peak" $OUT/$tag.json 2>/dev/null
+  grep -E "seconds_per_1k|train_seconds|test_psnr|anchors|gaussians|peak|render_fps|render_ms" $OUT/$tag.json 2>/dev/null
   return $rc
 }
