@@ -6,8 +6,8 @@ Trains with nerfstudio's own Trainer for `--steps` steps (the schedule of the ns
 - phase split: `--phase-steps` further steps where each phase is bracketed by CUDA events (GPU
   timeline ms) and host timers (CPU ms), synchronising once per step;
 - the torch profiler over `--profiler-steps` steps: the top kernels/ops by CUDA time;
-- rendering FPS over every training view at full resolution (decode + rasterize in eval mode, as a viewer
-  would), synchronised per frame;
+- rendering FPS over `--fps-frames` training views (cycled) at full resolution (decode + rasterize in eval
+  mode, as a viewer would), synchronised per frame (atlasgs_ns.bench.render_speed);
 - optionally the decoded surfels of one training view (`--dump-surfels`) for benchmarks/rasterizer_parity.py.
 Prints a Markdown table and writes the figures as JSON.
 """
