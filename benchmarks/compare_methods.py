@@ -69,10 +69,41 @@ def ns_train_args(name: str, scene: Path, steps: int, output_dir: Path, extra: l
             "--experiment-name", name, *NO_EVAL, *extra, *data_args]
 
 
-def run(cmd, log: Path) -> int:
+def run(cmd, log: Path, env: dict | None = None) -> int:
     print("$", " ".join(cmd), flush=True)
     with log.open("w") as handle:
-        return subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT).returncode
+        return subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT, env=env).returncode
+
+
+def train_export_evaluate(name: str, train_args: list, scene: Path, out: Path, voxel_size: float,
+                          backend: str = "torch", env: dict | None = None) -> dict:
+    """Trains one ns-train command line (train_and_measure), exports its mesh with `python -m atlasgs_ns.export`
+    and scores it with atlasgs_ns.eval.eval_mesh; files go to OUT/NAME.*. Returns the training figures and
+    the mesh metrics, or {"error": ...} naming the stage that failed."""
+    py = sys.executable
+    started = time.time()
+    train_json = out / f"{name}.train.json"
+    cmd = [py, "-m", "atlasgs_ns.bench.train_and_measure", "--out", str(train_json),
+           "--render-dir", str(out / f"{name}_renders"), "--", *train_args]
+    if run(cmd, out / f"{name}.train.log", env) != 0:
+        return {"error": "training failed (see log)"}
+    train = json.loads(train_json.read_text())
+    config = Path(train["output_dir"]) / "config.yml"
+    mesh_dir = out / f"{name}_mesh"
+    export_started = time.time()
+    cmd = [py, "-m", "atlasgs_ns.export", "--load-config", str(config), "--output-dir", str(mesh_dir),
+           "--voxel-size", str(voxel_size), "--backend", backend, "--overwrite"]
+    if run(cmd, out / f"{name}.export.log", env) != 0:
+        return {**train, "error": "export failed (see log)"}
+    export_seconds = time.time() - export_started
+    metrics_json = out / f"{name}.metrics.json"
+    cmd = [py, "-m", "atlasgs_ns.eval.eval_mesh", "--pred", str(mesh_dir / "mesh.ply"), "--scene", str(scene),
+           "--output", str(metrics_json), "--overwrite", "--backend", backend]
+    if run(cmd, out / f"{name}.eval.log", env) != 0:
+        return {**train, "error": "evaluation failed (see log)"}
+    metrics = json.loads(metrics_json.read_text())
+    return {**train, "export_seconds": round(export_seconds, 1), **metrics,
+            "total_seconds": round(time.time() - started, 1)}
 
 
 def main() -> None:
@@ -87,36 +118,10 @@ def main() -> None:
                     "'--machine.device-type cpu'")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    py = sys.executable
     results = {}
     for name in args.methods:
-        started = time.time()
-        train_json = args.out / f"{name}.train.json"
-        cmd = [py, "-m", "atlasgs_ns.bench.train_and_measure", "--out", str(train_json),
-               "--render-dir", str(args.out / f"{name}_renders"), "--",
-               *ns_train_args(name, args.scene, args.steps, args.runs / name, shlex.split(args.train_args))]
-        if run(cmd, args.out / f"{name}.train.log") != 0:
-            results[name] = {"error": "training failed (see log)"}
-            continue
-        train = json.loads(train_json.read_text())
-        config = Path(train["output_dir"]) / "config.yml"
-        mesh_dir = args.out / f"{name}_mesh"
-        export_started = time.time()
-        cmd = [py, "-m", "atlasgs_ns.export", "--load-config", str(config), "--output-dir", str(mesh_dir),
-               "--voxel-size", str(args.voxel_size), "--backend", "torch", "--overwrite"]
-        if run(cmd, args.out / f"{name}.export.log") != 0:
-            results[name] = {**train, "error": "export failed (see log)"}
-            continue
-        export_seconds = time.time() - export_started
-        metrics_json = args.out / f"{name}.metrics.json"
-        cmd = [py, "-m", "atlasgs_ns.eval.eval_mesh", "--pred", str(mesh_dir / "mesh.ply"), "--scene", str(args.scene),
-               "--output", str(metrics_json), "--overwrite", "--backend", "torch"]
-        if run(cmd, args.out / f"{name}.eval.log") != 0:
-            results[name] = {**train, "error": "evaluation failed (see log)"}
-            continue
-        metrics = json.loads(metrics_json.read_text())
-        results[name] = {**train, "export_seconds": round(export_seconds, 1), **metrics,
-                         "total_seconds": round(time.time() - started, 1)}
+        train_args = ns_train_args(name, args.scene, args.steps, args.runs / name, shlex.split(args.train_args))
+        results[name] = train_export_evaluate(name, train_args, args.scene, args.out, args.voxel_size)
         (args.out / "results.json").write_text(json.dumps(results, indent=2))
     rows = ["| method | steps | train s | s/1k steps | peak GPU GiB | primitives | test PSNR | train PSNR | test coverage | Acc cm | Comp cm | CD cm | Prec % | Recall % | F1 % |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

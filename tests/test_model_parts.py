@@ -142,24 +142,38 @@ def test_statistics_of_rarely_seen_slots_accumulate_until_judged():
     assert stats.slot_count.tolist() == [0.0, 0.0]
 
 
-def test_depth_loss_is_scale_and_shift_invariant():
+def _one_layer(depth):
+    """The blended sums of a render where one opaque surfel covers every pixel at `depth`."""
+    return dict(alpha=torch.ones_like(depth), inverse_depth=1.0 / depth, inverse_depth_square=1.0 / depth**2)
+
+
+@pytest.mark.parametrize("form", ["surfel", "blended"])
+def test_depth_loss_is_scale_and_shift_invariant(form):
     depth = 1.0 + torch.rand(32, 32, 1)
     valid = torch.ones(32, 32, 1, dtype=torch.bool)
-    assert losses.mono_depth_loss(depth, 3.0 * depth + 0.7, valid, valid) < 1e-10
-    assert losses.mono_depth_loss(depth, 2.0 / depth + 0.1, valid, valid, prior_kind="disparity") < 1e-10
+
+    def loss(prior, **kwargs):
+        return losses.mono_depth_loss(depth, prior, valid, valid, form=form, **_one_layer(depth), **kwargs)
+
+    exact = 1e-10 if form == "blended" else 1e-6  # surfel: three float32 sums that nearly cancel
+    assert loss(3.0 * depth + 0.7) < exact
+    assert loss(2.0 / depth + 0.1, prior_kind="disparity") < exact
     warped = 3.0 * depth + 0.7 + 0.3 * torch.rand_like(depth)
-    assert losses.mono_depth_loss(depth, warped, valid, valid) > 1e-4
+    assert loss(warped) > 1e-4
     # a disparity prior read as depth does not fit
-    assert losses.mono_depth_loss(depth, 2.0 / depth, valid, valid) > 1e-3
+    assert loss(2.0 / depth) > 1e-3
 
 
-def test_depth_loss_gradient_pulls_towards_the_prior():
+@pytest.mark.parametrize("form", ["surfel", "blended"])
+def test_depth_loss_gradient_pulls_towards_the_prior(form):
     depth = (1.0 + torch.rand(16, 16, 1)).requires_grad_(True)
     prior = depth.detach().clone()
-    prior[:8] += 0.5
+    prior[:2] += 0.5
     valid = torch.ones(16, 16, 1, dtype=torch.bool)
-    losses.mono_depth_loss(depth, prior, valid, valid).backward()
-    assert depth.grad.abs().sum() > 0
+    losses.mono_depth_loss(depth, prior, valid, valid, form=form, **_one_layer(depth)).backward()
+    # rows whose prior lies farther are pushed back, and the agreeing rows are left (nearly) alone
+    assert depth.grad[:2].mean() < 0
+    assert depth.grad[2:].abs().mean() < 0.1 * depth.grad[:2].abs().mean()
 
 
 def test_normal_prior_and_consistency_losses():
@@ -199,7 +213,8 @@ def test_masked_losses_equal_the_indexing_forms_and_ignore_invalid_values(kind):
     render_valid = torch.rand(24, 20, 1, generator=g) > 0.2
     prior_with_nan = torch.where(prior_valid, prior, torch.full_like(prior, float("nan")))
     depth_with_zeros = torch.where(render_valid, depth, torch.zeros_like(depth)).requires_grad_(True)
-    loss = losses.mono_depth_loss(depth_with_zeros, prior_with_nan, prior_valid, render_valid, prior_kind=kind)
+    loss = losses.mono_depth_loss(depth_with_zeros, prior_with_nan, prior_valid, render_valid, prior_kind=kind,
+                                  form="blended", robust_fit=False)
     expected = _reference_depth_loss(depth, prior, prior_valid & render_valid, kind)
     assert float(loss) == pytest.approx(float(expected), rel=1e-6)
     loss.backward()
@@ -207,7 +222,8 @@ def test_masked_losses_equal_the_indexing_forms_and_ignore_invalid_values(kind):
     assert depth_with_zeros.grad[~(prior_valid & render_valid)].abs().max() == 0
     few = torch.zeros_like(prior_valid)
     few.view(-1)[:15] = True
-    assert float(losses.mono_depth_loss(depth, prior, few, few)) == 0.0
+    assert float(losses.mono_depth_loss(depth, prior, few, few, form="blended")) == 0.0
+    assert float(losses.mono_depth_loss(depth, prior, few, few, **_one_layer(depth))) == 0.0
 
     n = torch.nn.functional.normalize(torch.randn(24, 20, 3, generator=g, dtype=torch.float64), dim=-1)
     normal_prior = torch.nn.functional.normalize(torch.randn(24, 20, 3, generator=g, dtype=torch.float64), dim=-1)

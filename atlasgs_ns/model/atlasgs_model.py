@@ -39,6 +39,15 @@ class LossWeights:
     depth_start: int = 0
     depth_norm: Literal["l2", "l1"] = "l2"
     """Penalty on the relative residual of the aligned depth prior (l2: squared, l1: absolute)."""
+    depth_form: losses.DepthForm = "surfel"
+    """What the depth prior supervises: "surfel", every surfel's own depth along each ray, weighted by its
+    blending weight (floaters in front of a surface are pulled onto it or faded, the surface is left alone);
+    "blended" or "median", one depth per pixel (kept for comparison: see losses.mono_depth_loss)."""
+    depth_fit: losses.DepthFit = "prior_to_render"
+    """Direction of the per-image scale/shift fit ("render_to_prior" is the paper's eq. 8; blended/median only)."""
+    depth_robust_fit: bool = True
+    """Cauchy-reweighted scale/shift fit: pixels that disagree with the rest of the image (floaters) do not
+    move the target of every other pixel."""
     normal: float = 0.1
     normal_start: int = 0
     semantic: float = 1.0
@@ -178,6 +187,10 @@ class AtlasGSModel(Model):
             return {"detached_mode": self.config.semantic_pass}
         return {}
 
+    def _depth_active(self) -> bool:
+        w = self.config.losses
+        return self.training and w.depth > 0 and self.step >= w.depth_start
+
     def _distortion_active(self) -> bool:
         w = self.config.losses
         return w.distortion > 0 and self.step >= w.distortion_start
@@ -196,12 +209,13 @@ class AtlasGSModel(Model):
         surfels = decode_surfels(self.anchor_params, self.decoders, centre, selected, compiled=compiled)
         background = self._background(self.device)
         semantic_probs = torch.softmax(surfels.semantic_logits, dim=-1)
+        depth_form = self.config.losses.depth_form if self._depth_active() else None
         out = rasterize_surfels(
             surfels.means, surfels.quats, surfels.scales, surfels.opacities, surfels.colors, cam,
             near=self.config.near_plane, background=background, backend=self.config.rasterizer_backend,
-            detached_features=semantic_probs, need_median=not self.training,
-            need_distortion=not self.training or self._distortion_active(), compiled=compiled,
-            **self._backend_options(),
+            detached_features=semantic_probs, need_median=not self.training or depth_form == "median",
+            need_distortion=not self.training or self._distortion_active(),
+            need_depth_moments=depth_form == "surfel", compiled=compiled, **self._backend_options(),
         )
         alpha = out.alpha
         semantics = out.detached_features
@@ -216,6 +230,8 @@ class AtlasGSModel(Model):
             "rgb": out.features.clamp(0.0, 1.0),
             "depth": out.depth,
             "depth_median": out.depth_median,
+            "inverse_depth": out.inverse_depth,
+            "inverse_depth_square": out.inverse_depth_square,
             "accumulation": alpha,
             "normals": out.normals,
             "depth_normals": out.normals_from_depth,
@@ -302,9 +318,11 @@ class AtlasGSModel(Model):
         loss = {"rgb_loss": self.loss_fns.photometric_loss(outputs["rgb"], gt, self.ssim, w.ssim_lambda)}
         render_valid = outputs["accumulation"].detach() > 0.5
         if "mono_depth" in batch and w.depth > 0 and self.step >= w.depth_start:
+            penalised = outputs["depth_median"] if w.depth_form == "median" else outputs["depth"]
             loss["depth_loss"] = w.depth * self.loss_fns.mono_depth_loss(
-                outputs["depth"], batch["mono_depth"], batch["mono_depth_valid"], render_valid, self.depth_prior_kind,
-                norm=w.depth_norm,
+                penalised, batch["mono_depth"], batch["mono_depth_valid"], render_valid, self.depth_prior_kind,
+                norm=w.depth_norm, form=w.depth_form, fit=w.depth_fit, robust_fit=w.depth_robust_fit, alpha=outputs["accumulation"],
+                inverse_depth=outputs["inverse_depth"], inverse_depth_square=outputs["inverse_depth_square"],
             )
         if "mono_normal" in batch and w.normal > 0 and self.step >= w.normal_start:
             loss["normal_loss"] = w.normal * self.loss_fns.normal_prior_loss(

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from types import SimpleNamespace
-from typing import Optional
+from typing import Literal, Optional
 
 import torch
 import torch.nn.functional as F
@@ -39,42 +39,131 @@ def fit_scale_shift(
     return a.float(), b.float()
 
 
+def fit_scale_shift_robust(
+    source: Float[Tensor, "M"], target: Float[Tensor, "M"], weights: Float[Tensor, "M"], iterations: int = 3
+) -> tuple[Tensor, Tensor]:
+    """`fit_scale_shift` reweighted `iterations` times with Cauchy weights 1 / (1 + (r / 2.385 s)^2), s the
+    median absolute residual (x 1.4826): pixels that disagree with the rest of the image (a floater in front
+    of the surface, a wrong patch of the prior) stop setting the scale and shift of all the others."""
+    a, b = fit_scale_shift(source, target, weights)
+    w0 = weights.detach()
+    for _ in range(iterations):
+        r = (a * source.detach() + b - target.detach()).abs()
+        used = w0 > 0
+        sigma = 1.4826 * torch.where(used, r, torch.full_like(r, float("nan"))).nanmedian().clamp_min(1e-9)
+        w = w0 / (1.0 + (r / (2.385 * sigma)) ** 2)
+        a, b = fit_scale_shift(source, target, w)
+    return a, b
+
+
 def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:
     """Mean of values where mask, 0 where mask is empty (no host synchronisation)."""
     picked = torch.where(mask, values, torch.zeros_like(values))
     return picked.sum() / mask.sum().clamp_min(1).to(values.dtype)
 
 
+DepthForm = Literal["surfel", "blended", "median"]
+DepthFit = Literal["prior_to_render", "render_to_prior"]
+
+
+def aligned_prior_inverse_depth(
+    depth: Float[Tensor, "H W 1"], prior: Float[Tensor, "H W 1"], mask: Bool[Tensor, "H W 1"], prior_kind: str,
+    robust_iterations: int = 3,
+) -> tuple[Float[Tensor, "H W 1"], Bool[Tensor, "H W 1"]]:
+    """(1 / t, where t > 0): the affine-invariant prior mapped into the render's units by the least-squares
+    scale and shift that best explain the (detached) rendered `depth`, in depth or inverse depth as the prior
+    is; the pixels where the aligned prior is not a positive depth drop out of the mask."""
+    d = depth.detach()
+    if prior_kind == "disparity":
+        d = 1.0 / d.clamp_min(1e-6)
+    flat = mask.reshape(-1)
+    d_flat = torch.where(flat, d.reshape(-1), torch.zeros_like(d.reshape(-1)))
+    p_flat = torch.where(flat, prior.reshape(-1).to(d.dtype), torch.zeros_like(d_flat))  # NaN where invalid
+    a, b = fit_scale_shift_robust(p_flat, d_flat, flat.to(d.dtype), robust_iterations)
+    aligned = (a * p_flat + b).reshape(d.shape)
+    ok = mask & (aligned > 1e-6)
+    safe = torch.where(ok, aligned, torch.ones_like(aligned))
+    return torch.where(ok, safe if prior_kind == "disparity" else 1.0 / safe, torch.zeros_like(safe)), ok
+
+
+def surfel_depth_error(
+    alpha: Float[Tensor, "H W 1"],
+    inverse_depth: Float[Tensor, "H W 1"],
+    inverse_depth_square: Float[Tensor, "H W 1"],
+    target_inverse_depth: Float[Tensor, "H W 1"],
+) -> Float[Tensor, "H W 1"]:
+    """sum_i w_i ((1/z_i - tau) / tau)^2 / alpha: the blending-weighted relative error of every surfel's own
+    ray-splat depth z_i against the target 1/tau, from the blended sums of w, w/z and w/z^2.
+
+    Unlike an error of the blended depth, a surfel that already lies on the target gets no gradient, and a
+    semi-transparent one in front of it is pulled onto the target or faded out, never compensated by
+    pushing the correct surface back."""
+    dtype = alpha.dtype
+    tau = target_inverse_depth.detach().double()  # the three sums nearly cancel: float64 keeps the difference
+    sq = inverse_depth_square.double() - 2.0 * tau * inverse_depth.double() + tau * tau * alpha.double()
+    tau_safe = torch.where(tau > 0, tau, torch.ones_like(tau))
+    return ((sq.clamp_min(0.0) / (tau_safe * tau_safe)) / alpha.detach().double().clamp_min(1e-6)).to(dtype)
+
+
 def mono_depth_loss(
-    rendered_depth: Float[Tensor, "H W 1"],
+    depth: Float[Tensor, "H W 1"],
     prior: Float[Tensor, "H W 1"],
     prior_valid: Bool[Tensor, "H W 1"],
     render_valid: Bool[Tensor, "H W 1"],
     prior_kind: str = "depth",
     min_pixels: int = 16,
     norm: str = "l2",
+    form: DepthForm = "surfel",
+    fit: DepthFit = "prior_to_render",
+    robust_fit: bool = True,
+    alpha: Optional[Float[Tensor, "H W 1"]] = None,
+    inverse_depth: Optional[Float[Tensor, "H W 1"]] = None,
+    inverse_depth_square: Optional[Float[Tensor, "H W 1"]] = None,
 ) -> Tensor:
-    """Scale-and-shift invariant depth loss against an affine-invariant prior (`norm` "l2" squared or "l1"
-    absolute relative residual).
+    """Scale-and-shift invariant depth loss against an affine-invariant prior (paper eq. 8).
 
-    The prior is aligned to the render (not the render to the prior, as the paper writes it): the
-    residual is then in the render's own units whatever the prior's arbitrary scale, so one weight
-    works for every image. For "disparity" priors the alignment is done in inverse depth.
-    Zero when fewer than `min_pixels` pixels are valid in both.
+    `depth` is the rendered depth the prior is aligned to (and, for the "blended" and "median" forms, the
+    depth that is penalised). The prior is aligned to the render, so residuals are relative errors in the
+    render's own units whatever the prior's arbitrary scale; for "disparity" priors in inverse depth.
+    Forms:
+      "surfel": `surfel_depth_error` (needs alpha, inverse_depth, inverse_depth_square): every surfel on a
+        pixel's ray is held to the prior, weighted by its blending weight. The default.
+      "blended" / "median": squared (`norm` "l2") or absolute ("l1") relative residual of `depth` itself.
+        Kept to measure against: the blend can be matched by semi-transparent layers while the surface
+        the mesh is fused from stays off, and its gradient pushes a correct surface behind a floater.
+    `fit` "render_to_prior" (blended / median only) aligns the render to the prior as the paper writes it,
+    ((w D + q) - D_prior) relative to the prior's mean. `robust_fit` reweights the fit (see
+    `fit_scale_shift_robust`) so that a floater's pixels do not shift the target of the whole image.
+    Zero when fewer than `min_pixels` pixels are valid.
     """
-    mask = (prior_valid & render_valid).reshape(-1)
-    m = mask.to(rendered_depth.dtype)
-    d = rendered_depth.reshape(-1)
+    mask = prior_valid & render_valid
+    iterations = 3 if robust_fit else 0
+    if form == "surfel":
+        tau, ok = aligned_prior_inverse_depth(depth, prior, mask, prior_kind, iterations)
+        if alpha is None or inverse_depth is None or inverse_depth_square is None:
+            raise ValueError("mono_depth_loss form 'surfel' needs alpha, inverse_depth and inverse_depth_square")
+        error = surfel_depth_error(alpha, inverse_depth, inverse_depth_square, tau)
+        per_pixel = error if norm == "l2" else error.clamp_min(1e-12).sqrt()
+        loss = _masked_mean(torch.where(ok, per_pixel, torch.zeros_like(per_pixel)), ok)
+        return torch.where(ok.sum() >= min_pixels, loss, torch.zeros_like(loss))
+    flat = mask.reshape(-1)
+    m = flat.to(depth.dtype)
+    d = depth.reshape(-1)
     p = prior.reshape(-1).to(d.dtype)
-    p = torch.where(mask, p, torch.zeros_like(p))  # priors may hold NaN where invalid
+    p = torch.where(flat, p, torch.zeros_like(p))  # priors may hold NaN where invalid
     if prior_kind == "disparity":
         d = 1.0 / d.clamp_min(1e-6)
-    d = torch.where(mask, d, torch.zeros_like(d))  # invalid pixels must not reach the sums (1/0 there)
-    a, b = fit_scale_shift(p, d, m)
-    residual = d - (a * p + b)
-    scale = _masked_mean(d.detach().abs(), mask).clamp_min(1e-6)  # relative error: disparity and depth alike
+    d = torch.where(flat, d, torch.zeros_like(d))  # invalid pixels must not reach the sums (1/0 there)
+    if fit == "render_to_prior":
+        a, b = fit_scale_shift_robust(d, p, m, iterations)
+        residual = (a * d + b) - p
+        scale = _masked_mean(p.abs(), flat).clamp_min(1e-6)
+    else:
+        a, b = fit_scale_shift_robust(p, d, m, iterations)
+        residual = d - (a * p + b)
+        scale = _masked_mean(d.detach().abs(), flat).clamp_min(1e-6)  # relative error: disparity and depth alike
     relative = residual / scale
-    loss = _masked_mean(relative.pow(2) if norm == "l2" else relative.abs(), mask)
+    loss = _masked_mean(relative.pow(2) if norm == "l2" else relative.abs(), flat)
     return torch.where(m.sum() >= min_pixels, loss, torch.zeros_like(loss))
 
 

@@ -11,7 +11,7 @@ from torch import Tensor
 from atlasgs_ns.compiled import maybe_compiled
 
 from .depth_normals import normals_from_depth
-from .projection import pixel_grid
+from .projection import contract_inverse_depth_square, pixel_grid
 from .types import RawRender, SurfelCamera, SurfelRenderOutput
 
 Backend = Literal["auto", "gsplat", "torch"]
@@ -124,6 +124,8 @@ def finish_render(
         visible=raw.radii > 0,
         detached_features=raw.detached_features,
         inverse_depth=inv_sum,
+        inverse_depth_square=None if raw.inverse_depth_square_coeffs is None else contract_inverse_depth_square(
+            raw.inverse_depth_square_coeffs, pixel_grid(raw.alpha.shape[0], raw.alpha.shape[1], raw.alpha)),
         backend=backend,
     )
 
@@ -144,6 +146,7 @@ def rasterize_surfels(
     need_normals_from_depth: bool = True,
     need_distortion: bool = True,
     need_median: bool = True,
+    need_depth_moments: bool = False,
     compiled: bool = False,
     **backend_options,
 ) -> SurfelRenderOutput:
@@ -160,7 +163,8 @@ def rasterize_surfels(
             (gradient reaches only these features): `out.detached_features`, no background.
             On gsplat this costs a second, forward-cheap kernel call; on torch one extra matmul.
         need_normals_from_depth / need_distortion / need_median: skip outputs you do not use
-            (they come back as None / None / zeros). On gsplat, the median needs a second
+            (they come back as None / None / zeros). need_depth_moments: also blend 1/z_i^2
+            (`out.inverse_depth_square`, six more channels), for losses on every surfel's depth. On gsplat, the median needs a second
             forward-only pass and distortion is free; on torch distortion costs a little.
         compiled: run the per-surfel and per-pixel math around the kernels through torch.compile in
             training steps (gsplat: the ray-transform and channel preparation; both: finish_render).
@@ -179,6 +183,7 @@ def rasterize_surfels(
         means=means, quats=quats, scales=scales, opacities=opacities, features=features,
         viewmat=viewmat, K=K, width=int(camera.width), height=int(camera.height),
         near=near, far=far, detached_features=detached_features, need_distortion=need_distortion,
+        need_depth_moments=need_depth_moments,
     )
     if name == "torch":
         from .torch_backend import rasterize_torch

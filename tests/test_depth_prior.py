@@ -1,0 +1,105 @@
+"""The mono-depth loss against a floater: a semi-transparent surfel in front of a correct surface.
+
+With an exact prior the only thing wrong is the floater, so the loss's gradient must move it onto the
+surface or fade it, and leave the surface alone. The per-pixel blended depth fails this: the blend of the
+floater and the surface is too near, and pushing every surfel on the ray back (the correct surface too)
+lowers the loss as well as fixing the floater does.
+"""
+
+import math
+
+import pytest
+import torch
+
+from atlasgs_ns.model import losses
+from atlasgs_ns.render import rasterize_surfels
+from atlasgs_ns.render.types import SurfelCamera
+
+CAMERA = SurfelCamera(torch.eye(4), torch.tensor([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]]), 64, 48)
+TILT = math.radians(20)
+SURFACE_QUAT = [math.cos(TILT / 2), 0.0, math.sin(TILT / 2), 0.0]  # a wall tilted about the camera's y axis
+
+
+def _scene(floater_opacity: float):
+    """(means, quats, scales, opacities): [0] a small floater at 1 m, [1] the surface at 2.5 m."""
+    means = torch.tensor([[0.1, 0.0, 1.0], [0.0, 0.0, 2.5]], requires_grad=True)
+    quats = torch.tensor([[1.0, 0.0, 0.0, 0.0], SURFACE_QUAT])
+    scales = torch.tensor([[0.04, 0.04], [4.0, 4.0]])
+    opacities = torch.tensor([floater_opacity, 0.99], requires_grad=True)
+    return means, quats, scales, opacities
+
+
+def _render(means, quats, scales, opacities):
+    colours = torch.full((means.shape[0], 3), 0.5)
+    return rasterize_surfels(means, quats, scales, opacities, colours, CAMERA, backend="torch", need_depth_moments=True)
+
+
+@pytest.fixture(scope="module")
+def exact_prior():
+    """Exact depth of the surface alone, as an affine-invariant prior (scale 3, shift 1)."""
+    means, quats, scales, opacities = _scene(0.0)
+    with torch.no_grad():
+        depth = _render(means[1:], quats[1:], scales[1:], opacities[1:]).depth
+    return 3.0 * depth + 1.0, depth > 0
+
+
+def _gradients(form: str, robust: bool, exact_prior):
+    prior, valid = exact_prior
+    means, quats, scales, opacities = _scene(0.6)
+    out = _render(means, quats, scales, opacities)
+    depth = out.depth_median if form == "median" else out.depth
+    loss = losses.mono_depth_loss(
+        depth, prior, valid, out.alpha > 0.5, form=form, robust_fit=robust, alpha=out.alpha,
+        inverse_depth=out.inverse_depth, inverse_depth_square=out.inverse_depth_square,
+    )
+    loss.backward()
+    opacity_grad = opacities.grad if opacities.grad is not None else torch.zeros(2)
+    return means.grad[:, 2], opacity_grad
+
+
+def test_the_scene_has_a_floater_on_a_few_pixels(exact_prior):
+    prior, valid = exact_prior
+    out = _render(*_scene(0.6))
+    wrong = (out.depth - (prior - 1.0) / 3.0).abs() > 0.01
+    assert 0.01 < float(wrong.float().mean()) < 0.1
+    assert bool((out.alpha > 0.5).all())
+
+
+def test_surfel_form_moves_or_fades_the_floater_and_leaves_the_surface(exact_prior):
+    dz, dopacity = _gradients("surfel", True, exact_prior)
+    assert dz[0] < 0  # gradient descent moves the floater back, towards the surface
+    assert dopacity[0] > 0  # and fades it
+    assert abs(float(dz[1])) < 1e-4 * abs(float(dz[0]))  # the correct surface does not move
+    assert abs(float(dopacity[1])) < 1e-4 * abs(float(dopacity[0]))
+
+
+@pytest.mark.parametrize("robust", [False, True])
+def test_blended_form_moves_the_correct_surface(robust, exact_prior):
+    """Today's form (and the same with a robust fit): the surface takes a large share of the correction."""
+    dz, _ = _gradients("blended", robust, exact_prior)
+    assert abs(float(dz[1])) > 0.2 * abs(float(dz[0]))
+
+
+def test_a_plain_fit_lets_the_floater_shift_the_target_of_every_pixel(exact_prior):
+    """Without the robust fit, the floater's pixels bias the per-image scale/shift, so even the surfel
+    form then pulls the correct surface."""
+    dz, _ = _gradients("surfel", False, exact_prior)
+    assert abs(float(dz[1])) > 0.01 * abs(float(dz[0]))
+
+
+def test_median_form_never_fades_the_floater(exact_prior):
+    _, dopacity = _gradients("median", True, exact_prior)
+    assert float(dopacity.abs().max()) == 0.0
+
+
+def test_surfel_error_is_the_weighted_error_of_each_surfel():
+    """Two layers at known depths with weights 0.3 and 0.6: the blended sums give sum_i w_i e_i^2 / alpha."""
+    w = torch.tensor([0.3, 0.6])
+    z = torch.tensor([1.0, 2.0])
+    alpha = w.sum().reshape(1, 1, 1)
+    inverse_depth = (w / z).sum().reshape(1, 1, 1)
+    inverse_depth_square = (w / z**2).sum().reshape(1, 1, 1)
+    target = torch.full((1, 1, 1), 1.0 / 2.0)
+    expected = float((w * ((1.0 / z - 0.5) / 0.5) ** 2).sum() / w.sum())
+    value = losses.surfel_depth_error(alpha, inverse_depth, inverse_depth_square, target)
+    assert float(value) == pytest.approx(expected, rel=1e-6)
