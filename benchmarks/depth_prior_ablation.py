@@ -25,18 +25,22 @@ sys.path.insert(0, str(Path(__file__).parent))
 from compare_methods import NO_EVAL, train_export_evaluate  # noqa: E402
 
 DEPTH = "--pipeline.model.losses."
+ON = [f"{DEPTH}depth", "0.25"]
+PLAIN_FIT = [f"{DEPTH}depth-robust-fit", "False"]
+TURNS = [f"{DEPTH}depth-orientation-grad", "True"]  # the rasterizer's own depth: the loss may turn surfels
 VARIANTS = {
     "off": [f"{DEPTH}depth", "0"],
-    # the form every preset switched off: blended depth, plain least-squares fit of the prior to the render
-    "blended-plain": [f"{DEPTH}depth", "0.25", f"{DEPTH}depth-form", "blended", f"{DEPTH}depth-robust-fit", "False"],
-    "blended": [f"{DEPTH}depth", "0.25", f"{DEPTH}depth-form", "blended"],
-    "blended-paper-fit": [f"{DEPTH}depth", "0.25", f"{DEPTH}depth-form", "blended", f"{DEPTH}depth-fit",
-                          "render_to_prior", f"{DEPTH}depth-robust-fit", "False"],
-    "median": [f"{DEPTH}depth", "0.25", f"{DEPTH}depth-form", "median"],
-    "surfel-plain": [f"{DEPTH}depth", "0.25", f"{DEPTH}depth-form", "surfel", f"{DEPTH}depth-robust-fit", "False"],
-    "surfel": [f"{DEPTH}depth", "0.25", f"{DEPTH}depth-form", "surfel"],
-    "surfel-0.1": [f"{DEPTH}depth", "0.1", f"{DEPTH}depth-form", "surfel"],
-    "surfel-1.0": [f"{DEPTH}depth", "1.0", f"{DEPTH}depth-form", "surfel"],
+    # the form every preset had switched off: blended depth, plain fit of the prior to the render, gradient
+    # through the rasterizer's ray-splat depth (orientation included)
+    "blended-plain": [*ON, f"{DEPTH}depth-form", "blended", *PLAIN_FIT, *TURNS],
+    "blended-plain-no-turn": [*ON, f"{DEPTH}depth-form", "blended", *PLAIN_FIT],
+    "blended-turn": [*ON, f"{DEPTH}depth-form", "blended", *TURNS],
+    "blended-paper-fit": [*ON, f"{DEPTH}depth-form", "blended", f"{DEPTH}depth-fit", "render_to_prior", *PLAIN_FIT,
+                          *TURNS],
+    "median": [*ON, f"{DEPTH}depth-form", "median"],
+    "surfel-turn": [*ON, f"{DEPTH}depth-form", "surfel", *TURNS],
+    "surfel-plain": [*ON, f"{DEPTH}depth-form", "surfel", *PLAIN_FIT],
+    "surfel": [*ON, f"{DEPTH}depth-form", "surfel"],  # the default
 }
 COLUMNS = ["test_psnr", "anchors", "Acc", "Comp", "CD", "Prec", "Recall", "F1"]
 

@@ -103,3 +103,71 @@ def test_surfel_error_is_the_weighted_error_of_each_surfel():
     expected = float((w * ((1.0 / z - 0.5) / 0.5) ** 2).sum() / w.sum())
     value = losses.surfel_depth_error(alpha, inverse_depth, inverse_depth_square, target)
     assert float(value) == pytest.approx(expected, rel=1e-6)
+
+
+def _random_view(n: int = 300, seed: int = 0):
+    from atlasgs_ns.render.types import SurfelCamera as Camera
+
+    g = torch.Generator().manual_seed(seed)
+    c, s = math.cos(0.3), math.sin(0.3)
+    viewmat = torch.eye(4)
+    viewmat[:3, :3] = torch.tensor([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+    viewmat[:3, 3] = torch.tensor([0.1, -0.2, 0.3])
+    camera = Camera(viewmat, torch.tensor([[60.0, 0, 40], [0, 60.0, 30], [0, 0, 1]]), 80, 60)
+    in_view = torch.randn(n, 3, generator=g) * 0.5 + torch.tensor([0.0, 0.0, 3.0])
+    means = (in_view - viewmat[:3, 3]) @ viewmat[:3, :3]  # world points that land in front of the camera
+    quats = torch.randn(n, 4, generator=g)
+    scales = 0.05 + 0.1 * torch.rand(n, 2, generator=g)
+    opacities = 0.2 + 0.7 * torch.rand(n, generator=g)
+    return means, quats, scales, opacities, camera
+
+
+def test_depth_planes_blend_to_the_rasterizers_depth_sums(monkeypatch):
+    """Without the edge-on fallback the planes are the rasterizer's own: their blends equal its
+    sum_i w_i / z_i and sum_i w_i / z_i^2."""
+    from atlasgs_ns.model import depth_planes
+    from atlasgs_ns.render.projection import contract_inverse_depth_square, pixel_grid
+
+    monkeypatch.setattr(depth_planes, "MIN_GRAZING_COS", 0.0)
+    means, quats, scales, opacities, camera = _random_view()
+    planes = depth_planes.surfel_inverse_depth_planes(means, quats, camera.viewmat, camera.K)
+    features = torch.cat([torch.rand(means.shape[0], 3), planes], dim=-1)
+    out = rasterize_surfels(means, quats, scales, opacities, features, camera, background=torch.zeros(12),
+                            backend="torch", need_depth_moments=True)
+    pixels = pixel_grid(camera.height, camera.width, out.alpha)
+    inverse_depth = (out.features[..., 3:6] * pixels).sum(-1, keepdim=True)
+    square = contract_inverse_depth_square(out.features[..., 6:12], pixels)
+    assert float((inverse_depth - out.inverse_depth).abs().max()) < 1e-4 * float(out.inverse_depth.abs().max())
+    # float32: edge-on surfels have huge coefficients, contracted with x^2 up to 80^2
+    assert float((square - out.inverse_depth_square).abs().max()) < 5e-3 * float(out.inverse_depth_square.abs().max())
+
+
+def test_depth_planes_move_centres_along_normals_and_never_turn_surfels():
+    from atlasgs_ns.model.depth_planes import surfel_inverse_depth_planes
+    from atlasgs_ns.render.projection import quat_to_rotmat
+
+    means, quats, _, _, camera = _random_view(50)
+    means.requires_grad_(True)
+    quats.requires_grad_(True)
+    planes = surfel_inverse_depth_planes(means, quats, camera.viewmat, camera.K)
+    planes.pow(2).sum().backward()
+    assert quats.grad is None or float(quats.grad.abs().max()) == 0.0
+    normals = quat_to_rotmat(quats.detach())[:, :, 2]
+    in_camera = means.detach() @ camera.viewmat[:3, :3].T + camera.viewmat[:3, 3]
+    cos = ((normals @ camera.viewmat[:3, :3].T) * in_camera).sum(-1).abs() / in_camera.norm(dim=-1)
+    seen = cos > 0.2  # (edge-on surfels get the fronto-parallel plane instead)
+    grad, n = means.grad[seen], normals[seen]
+    along = (grad * n).sum(-1, keepdim=True) * n
+    assert bool(seen.sum() > 20)
+    assert float((grad - along).norm(dim=-1).max()) < 1e-4 * float(grad.norm(dim=-1).max())
+
+
+def test_edge_on_surfels_get_the_plane_facing_the_camera():
+    from atlasgs_ns.model.depth_planes import surfel_inverse_depth_planes
+
+    K = torch.tensor([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    centre = torch.tensor([[0.0, 0.0, 2.0]])
+    edge_on = torch.tensor([[math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0]])  # normal along x: edge-on
+    r = surfel_inverse_depth_planes(centre, edge_on, torch.eye(4), K)[0, :3]
+    pixel = torch.tensor([40.0, 20.0, 1.0])
+    assert float(r @ pixel) == pytest.approx(0.5, rel=1e-6)  # 1 / z of the fronto-parallel plane at 2 m

@@ -21,6 +21,7 @@ from atlasgs_ns.model.anchor_field import decode_surfels, frustum_anchor_mask, i
 from atlasgs_ns.model.anchor_growth import AnchorStatistics, GrowthConfig, refine_anchors
 from atlasgs_ns.model.cameras import to_surfel_camera
 from atlasgs_ns.model.decoders import SurfelDecoders
+from atlasgs_ns.model.depth_planes import PLANE_CHANNELS, surfel_inverse_depth_planes
 from atlasgs_ns.model.image_metrics import ImageMetrics
 from atlasgs_ns.model.optimizer_ops import sync_optimizer_params
 from atlasgs_ns.model.structure import StructureConfig, StructureTerms, build_plane_indicators
@@ -28,6 +29,7 @@ from atlasgs_ns.model.visualise import semantic_colormap
 from atlasgs_ns.model.voxel_grid import unique_voxel_centres
 from atlasgs_ns.render import rasterize_surfels
 from atlasgs_ns.render.interface import resolve_backend
+from atlasgs_ns.render.projection import contract_inverse_depth_square, pixel_grid
 
 
 @dataclass
@@ -45,6 +47,9 @@ class LossWeights:
     "blended" or "median", one depth per pixel (kept for comparison: see losses.mono_depth_loss)."""
     depth_fit: losses.DepthFit = "prior_to_render"
     """Direction of the per-image scale/shift fit ("render_to_prior" is the paper's eq. 8; blended/median only)."""
+    depth_orientation_grad: bool = False
+    """Let the depth loss turn surfels (the rasterizer's own ray-splat depth). Off: its gradient reaches
+    centres and opacities only (model/depth_planes.py says why)."""
     depth_robust_fit: bool = True
     """Cauchy-reweighted scale/shift fit: pixels that disagree with the rest of the image (floaters) do not
     move the target of every other pixel."""
@@ -209,14 +214,25 @@ class AtlasGSModel(Model):
         surfels = decode_surfels(self.anchor_params, self.decoders, centre, selected, compiled=compiled)
         background = self._background(self.device)
         semantic_probs = torch.softmax(surfels.semantic_logits, dim=-1)
-        depth_form = self.config.losses.depth_form if self._depth_active() else None
+        w = self.config.losses
+        depth_form = w.depth_form if self._depth_active() else None
+        planes = depth_form in ("surfel", "blended") and not w.depth_orientation_grad
+        colors, full_background = surfels.colors, background
+        if planes:  # blended per pixel with the colours: sum_i w_i r_i and sum_i w_i q_i
+            colors = torch.cat([colors, surfel_inverse_depth_planes(surfels.means, surfels.quats, cam.viewmat, cam.K)], -1)
+            full_background = torch.cat([background, background.new_zeros(PLANE_CHANNELS)])
         out = rasterize_surfels(
-            surfels.means, surfels.quats, surfels.scales, surfels.opacities, surfels.colors, cam,
-            near=self.config.near_plane, background=background, backend=self.config.rasterizer_backend,
+            surfels.means, surfels.quats, surfels.scales, surfels.opacities, colors, cam,
+            near=self.config.near_plane, background=full_background, backend=self.config.rasterizer_backend,
             detached_features=semantic_probs, need_median=not self.training or depth_form == "median",
             need_distortion=not self.training or self._distortion_active(),
-            need_depth_moments=depth_form == "surfel", compiled=compiled, **self._backend_options(),
+            need_depth_moments=depth_form == "surfel" and not planes, compiled=compiled, **self._backend_options(),
         )
+        rgb, inverse_depth, inverse_depth_square = out.features[..., :3], out.inverse_depth, out.inverse_depth_square
+        if planes:
+            pixels = pixel_grid(rgb.shape[0], rgb.shape[1], rgb)
+            inverse_depth = (out.features[..., 3:6] * pixels).sum(-1, keepdim=True)
+            inverse_depth_square = contract_inverse_depth_square(out.features[..., 6:], pixels)
         alpha = out.alpha
         semantics = out.detached_features
         if self.training:
@@ -227,11 +243,11 @@ class AtlasGSModel(Model):
             extra = {"normals_rgb": F.normalize(out.normals, dim=-1) * 0.5 + 0.5,
                      "semantics_colormap": semantic_colormap(semantics, alpha)}
         return {
-            "rgb": out.features.clamp(0.0, 1.0),
+            "rgb": rgb.clamp(0.0, 1.0),
             "depth": out.depth,
             "depth_median": out.depth_median,
-            "inverse_depth": out.inverse_depth,
-            "inverse_depth_square": out.inverse_depth_square,
+            "inverse_depth": inverse_depth,
+            "inverse_depth_square": inverse_depth_square,
             "accumulation": alpha,
             "normals": out.normals,
             "depth_normals": out.normals_from_depth,
@@ -319,6 +335,11 @@ class AtlasGSModel(Model):
         render_valid = outputs["accumulation"].detach() > 0.5
         if "mono_depth" in batch and w.depth > 0 and self.step >= w.depth_start:
             penalised = outputs["depth_median"] if w.depth_form == "median" else outputs["depth"]
+            if w.depth_form == "blended" and not w.depth_orientation_grad:  # same value, gradient of the planes
+                inv = outputs["inverse_depth"]
+                has = inv > 1e-12
+                penalised = torch.where(has, outputs["accumulation"] / torch.where(has, inv, torch.ones_like(inv)),
+                                        torch.zeros_like(inv))
             loss["depth_loss"] = w.depth * self.loss_fns.mono_depth_loss(
                 penalised, batch["mono_depth"], batch["mono_depth_valid"], render_valid, self.depth_prior_kind,
                 norm=w.depth_norm, form=w.depth_form, fit=w.depth_fit, robust_fit=w.depth_robust_fit, alpha=outputs["accumulation"],

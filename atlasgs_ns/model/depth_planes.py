@@ -1,0 +1,40 @@
+"""Per-surfel inverse-depth planes for the depth-prior loss, with the gradient of position only.
+
+A surfel's ray-splat depth at pixel P is z(P) = (n . mu) / (n . K^-1 P) for its centre mu and normal n
+(camera frame), so 1 / z(P) = r . P with r = K^-T n / (n . mu). The rasterizer computes the same planes
+from its ray transforms, but there the derivative of z(P) with respect to the orientation grows with the
+pixel's distance from the centre and with 1 / cos^2 of the viewing angle: on a trained model it made the
+depth loss's gradient on the covariance decoder thousands of times that of the photometric loss, so the
+loss turned surfels instead of moving them (BENCHMARKS.md, "Monocular depth prior"). Here n is detached:
+the depth prior moves centres along their normals and fades or keeps surfels through their blending
+weights; orientation stays the business of the normal prior and the photometric loss.
+"""
+
+from __future__ import annotations
+
+import torch
+from jaxtyping import Float
+from torch import Tensor
+
+from atlasgs_ns.render.projection import inverse_depth_square_coeffs, quat_to_rotmat
+
+MIN_GRAZING_COS = 0.05
+"""Surfels seen closer to edge-on than this (|cos| of the angle between the normal and the ray to the
+centre) get the fronto-parallel plane through their centre: their exact plane meets the pixel rays
+anywhere, and its inverse depth divides by almost zero."""
+
+PLANE_CHANNELS = 9  # r (3) and its square coefficients (6)
+
+
+def surfel_inverse_depth_planes(
+    means: Float[Tensor, "N 3"], quats: Float[Tensor, "N 4"], viewmat: Float[Tensor, "4 4"], K: Float[Tensor, "3 3"]
+) -> Float[Tensor, "N 9"]:
+    """[r, inverse_depth_square_coeffs(r)] per surfel, differentiable in `means` only."""
+    R_cw, t = viewmat[:3, :3], viewmat[:3, 3]
+    mu = means @ R_cw.T + t
+    n = quat_to_rotmat(quats.detach())[:, :, 2] @ R_cw.T.detach()  # normals, camera frame
+    facing = (n * mu.detach()).sum(-1, keepdim=True)
+    edge_on = facing.abs() < MIN_GRAZING_COS * mu.detach().norm(dim=-1, keepdim=True)
+    n = torch.where(edge_on, torch.tensor([0.0, 0.0, 1.0], dtype=n.dtype, device=n.device).expand_as(n), n)
+    r = (n @ torch.linalg.inv(K.detach()).to(n)) / (n * mu).sum(-1, keepdim=True)
+    return torch.cat([r, inverse_depth_square_coeffs(r)], dim=-1)
