@@ -42,15 +42,16 @@ class ExportAtlasGSMesh:
     """xmin ymin zmin xmax ymax zmax in scene units; faces outside are removed. Default: the scene box below."""
     scene_box_margin: float = 0.5
     """Without --crop-box, fuse only inside the box of the rendered depth points (0.5-99.5th percentile per
-    axis) grown by this many scene units per side: a few floaters far outside the scene would otherwise blow
-    up the dense TSDF volume. Negative: no automatic box."""
+    axis) grown by this many scene units per side: a few floaters far outside the scene would otherwise add
+    blocks and stray faces far from it. Negative: no automatic box."""
     min_cluster_triangles: int = 0
     """Remove connected components with fewer triangles (0 keeps everything)."""
     backend: Literal["auto", "open3d", "torch"] = "auto"
     """'open3d' (CPU), 'torch' (CPU or GPU, no open3d needed), or 'auto' (torch on CUDA, else open3d)."""
-    max_voxels: Optional[int] = None
-    """Torch backend: the most voxels its dense TSDF grid may have (default: what fits in half the free GPU
-    and host memory, about 20 bytes per voxel on the GPU and 48 on the host)."""
+    max_blocks: Optional[int] = None
+    """Torch backend: the most 8^3 voxel blocks its sparse TSDF may allocate around the rendered surface
+    (default: what fits in half the free GPU and host memory, about 10 KB per block on the GPU and 18 KB on
+    the host with colour)."""
     downscale: int = 1
     """Render the views at 1/downscale resolution."""
     overwrite: bool = False
@@ -93,7 +94,7 @@ class ExportAtlasGSMesh:
         CONSOLE.print(f"Fusing {len(frames)} views (voxel {self.voxel_size}, backend {self.backend})")
         mesh = fuse_tsdf(frames, voxel_size=self.voxel_size, sdf_trunc=self.sdf_trunc, depth_trunc=self.depth_trunc,
                          backend=self.backend, crop_box=crop, min_cluster_triangles=self.min_cluster_triangles,
-                         progress=True, max_voxels=self.max_voxels)
+                         progress=True, max_blocks=self.max_blocks)
         if mesh.is_empty():
             raise RuntimeError("TSDF fusion produced an empty mesh: check --depth-trunc, --voxel-size and the run")
         write_mesh(mesh_path, mesh, overwrite=self.overwrite)

@@ -41,7 +41,7 @@ def fuse_tsdf(
     crop_box: Optional[CropBox] = None,
     min_cluster_triangles: int = 0,
     progress: bool = True,
-    max_voxels: Optional[int] = None,
+    max_blocks: Optional[int] = None,
 ) -> TriangleMesh:
     """Fuse metric depth frames into a triangle mesh in the frames' world frame.
 
@@ -49,7 +49,8 @@ def fuse_tsdf(
     beyond this (metres) is ignored; device: torch backend only ('auto' = CUDA if available);
     crop_box: ((xmin, ymin, zmin), (xmax, ymax, zmax)) keeps faces inside it (the torch backend
     also limits its grid to it); min_cluster_triangles: drop connected components with fewer faces;
-    max_voxels: torch backend's dense-grid limit (default: half the free device and host memory).
+    max_blocks: torch backend's limit on allocated 8^3 voxel blocks (default: half the free device and host
+    memory).
     """
     if len(frames) == 0:
         raise ValueError("fuse_tsdf needs at least one DepthFrame")
@@ -67,7 +68,7 @@ def fuse_tsdf(
     else:
         mesh = fuse_tsdf_torch(
             frames, voxel_size, sdf_trunc, depth_trunc, device=device, crop_box=crop_box, progress=progress,
-            max_voxels=max_voxels,
+            max_blocks=max_blocks,
         )
     if crop_box is not None:
         mesh = crop_mesh(mesh, crop_box)

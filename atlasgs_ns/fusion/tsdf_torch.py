@@ -1,26 +1,29 @@
-"""TSDF fusion in pure torch (CPU or CUDA, no open3d), then marching cubes with scikit-image.
+"""TSDF fusion in pure torch (CPU or CUDA, no open3d): a block-sparse volume, then marching cubes.
 
-The volume is a dense grid over the bounding box of all back-projected depth (padded by the
-truncation), optionally intersected with a crop box. Integration follows open3d's legacy
-`ScalableTSDFVolume`: a voxel centre p projects to pixel (floor(u), floor(v)) of a frame with
-valid depth d; with sdf = d - z_cam(p), voxels with sdf > -sdf_trunc get tsdf = min(1, sdf/sdf_trunc)
-folded into a running average with weight 1 per observation (colours alike). Each frame only
-visits the voxels of the box around its own points and camera centre. A triangle is kept only
-when all 8 corners of its marching-cubes cell were observed (weight > 0), as in open3d.
+Voxel blocks are allocated only around the depth samples (`block_tsdf.BlockTSDFVolume`, which also holds
+the integration rules: those of open3d's legacy `ScalableTSDFVolume`), so memory and time grow with the
+observed surface, not with its bounding box. The mesh comes from scikit-image's marching cubes over the
+allocated blocks (`block_mesh.extract_block_mesh`); a triangle is kept only when all 8 corners of its
+cell were observed, as in open3d.
 """
 
 from __future__ import annotations
 
-import math
+import logging
 from typing import Optional, Sequence
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from atlasgs_ns.fusion.block_index import unpack_keys
+from atlasgs_ns.fusion.block_mesh import extract_block_mesh
+from atlasgs_ns.fusion.block_tsdf import BlockTSDFVolume, block_bytes
 from atlasgs_ns.fusion.frames import DepthFrame
 from atlasgs_ns.fusion.mesh import TriangleMesh
 from atlasgs_ns.fusion.postprocess import parse_crop_box
+
+logger = logging.getLogger(__name__)
 
 
 def resolve_device(device: Optional[str | torch.device]) -> torch.device:
@@ -57,7 +60,7 @@ def robust_depth_box(
     frames: Sequence[DepthFrame], depth_trunc: float, margin: float, percentile: float = 0.5, every: int = 16
 ) -> Optional[tuple[np.ndarray, np.ndarray]]:
     """Box of the back-projected depth between the `percentile` and 100 - `percentile` per axis, grown by
-    `margin`: what the views see, without the few far floaters that would blow up a dense TSDF grid.
+    `margin`: what the views see, without the few far floaters that would add blocks (and faces) far from the scene.
     Every `every`-th valid pixel is used. None without valid depth."""
     samples = [pts[::every] for pts in (frame.backproject(depth_trunc) for frame in frames) if len(pts)]
     if not samples:
@@ -68,155 +71,9 @@ def robust_depth_box(
     return lo, hi
 
 
-class TorchTSDFVolume:
-    """Dense TSDF grid. Voxel (i, j, k) has its centre at origin + (i, j, k) * voxel_size."""
-
-    def __init__(
-        self,
-        origin: np.ndarray,
-        dims: tuple[int, int, int],
-        voxel_size: float,
-        sdf_trunc: float,
-        with_color: bool,
-        device: torch.device,
-    ) -> None:
-        self.origin = np.asarray(origin, dtype=np.float64)
-        self.dims = tuple(int(d) for d in dims)
-        self.voxel_size = float(voxel_size)
-        self.sdf_trunc = float(sdf_trunc)
-        self.device = device
-        n = int(np.prod(self.dims))
-        self.tsdf = torch.ones(n, dtype=torch.float32, device=device)
-        self.weight = torch.zeros(n, dtype=torch.float32, device=device)
-        self.color = torch.zeros(n, 3, dtype=torch.float32, device=device) if with_color else None
-        # Voxels processed at once; bounds the temporaries (about 20 floats per voxel).
-        self.chunk_voxels = 1 << (25 if device.type == "cuda" else 21)
-
-    def _index_box(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        i0 = np.floor((lo - self.origin) / self.voxel_size).astype(np.int64)
-        i1 = np.ceil((hi - self.origin) / self.voxel_size).astype(np.int64)
-        return np.clip(i0, 0, np.array(self.dims) - 1), np.clip(i1, 0, np.array(self.dims) - 1)
-
-    @torch.no_grad()
-    def integrate(self, frame: DepthFrame, depth_trunc: float) -> None:
-        pts = frame.backproject(depth_trunc)
-        if len(pts) == 0:
-            return
-        centre = frame.camera_center()
-        lo = np.minimum(pts.min(axis=0), centre) - self.sdf_trunc
-        hi = np.maximum(pts.max(axis=0), centre) + self.sdf_trunc
-        i0, i1 = self._index_box(lo, hi)
-        if np.any(i1 < i0):
-            return
-        dev = self.device
-        depth = torch.from_numpy(frame.clean_depth(depth_trunc)).to(dev)
-        rgb = None
-        if self.color is not None:
-            rgb = torch.from_numpy(np.ascontiguousarray(frame.rgb)).to(dev).reshape(-1, 3)
-        H, W = depth.shape
-        R = torch.tensor(frame.viewmat[:3, :3], dtype=torch.float32, device=dev)
-        t = torch.tensor(frame.viewmat[:3, 3], dtype=torch.float32, device=dev)
-        fx, fy, cx, cy = (float(frame.K[0, 0]), float(frame.K[1, 1]), float(frame.K[0, 2]), float(frame.K[1, 2]))
-        _, ny, nz = self.dims
-        jy = torch.arange(i0[1], i1[1] + 1, device=dev)
-        kz = torch.arange(i0[2], i1[2] + 1, device=dev)
-        ys = (self.origin[1] + jy * self.voxel_size).float()
-        zs = (self.origin[2] + kz * self.voxel_size).float()
-        # Camera coordinates are separable in the grid axes: cam = R[:,0] x + R[:,1] y + R[:,2] z + t.
-        yz_cam = R[:, 1, None, None] * ys[None, :, None] + R[:, 2, None, None] * zs[None, None, :] + t[:, None, None]
-        yz_index = jy[:, None] * nz + kz[None, :]
-        slab = max(1, self.chunk_voxels // (len(jy) * len(kz)))
-        for a in range(int(i0[0]), int(i1[0]) + 1, slab):
-            ix = torch.arange(a, min(a + slab, int(i1[0]) + 1), device=dev)
-            xs = (self.origin[0] + ix * self.voxel_size).float()
-            cam = R[:, 0, None, None, None] * xs[None, :, None, None] + yz_cam[:, None]  # [3, sx, sy, sz]
-            z = cam[2]
-            z_safe = torch.where(z > 0, z, torch.ones_like(z))
-            u = fx * cam[0] / z_safe + cx
-            v = fy * cam[1] / z_safe + cy
-            ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-            pix = v.clamp(0, H - 1).long() * W + u.clamp(0, W - 1).long()
-            d = depth.reshape(-1)[pix]
-            sdf = d - z
-            ok &= (d > 0) & (sdf > -self.sdf_trunc)
-            if not bool(ok.any()):
-                continue
-            flat = (ix[:, None, None] * (ny * nz) + yz_index[None])[ok]
-            obs = torch.clamp(sdf[ok] / self.sdf_trunc, max=1.0)
-            w = self.weight[flat]
-            self.tsdf[flat] = (self.tsdf[flat] * w + obs) / (w + 1.0)
-            if self.color is not None:
-                self.color[flat] = (self.color[flat] * w[:, None] + rgb[pix[ok]]) / (w[:, None] + 1.0)
-            self.weight[flat] = w + 1.0
-
-    def extract_mesh(self) -> TriangleMesh:
-        """Marching cubes (CPU, scikit-image) on the observed cells, world-frame vertices and colours."""
-        from skimage.measure import marching_cubes
-
-        dims = self.dims
-        empty = TriangleMesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
-        if min(dims) < 2:
-            return empty
-        weight = self.weight.reshape(dims).cpu().numpy()
-        observed = weight > 0
-        cell_ok = np.ones(tuple(d - 1 for d in dims), dtype=bool)
-        for dx in (0, 1):
-            for dy in (0, 1):
-                for dz in (0, 1):
-                    cell_ok &= observed[dx : dims[0] - 1 + dx, dy : dims[1] - 1 + dy, dz : dims[2] - 1 + dz]
-        if not cell_ok.any():
-            return empty
-        # Crop to the observed cells to keep marching cubes small.
-        nzi = [np.nonzero(cell_ok.any(axis=tuple(a for a in range(3) if a != ax)))[0] for ax in range(3)]
-        c0 = np.array([ix[0] for ix in nzi])
-        c1 = np.array([ix[-1] + 1 for ix in nzi])  # last cell index + 1 = last voxel index
-        sl = tuple(slice(c0[a], c1[a] + 1) for a in range(3))
-        cells = cell_ok[tuple(slice(c0[a], c1[a]) for a in range(3))]
-        tsdf = self.tsdf.reshape(dims).cpu().numpy()[sl]
-        volume = np.where(observed[sl], tsdf, 1.0).astype(np.float32)
-        if not (volume.min() < 0.0 < volume.max()):
-            return empty
-        # skimage's mask marks cubes by one of their corners (which one differs between versions),
-        # so mark both the low and the high corner; the exact cell test below decides.
-        mask = np.zeros(volume.shape, dtype=bool)
-        mask[:-1, :-1, :-1] |= cells
-        mask[1:, 1:, 1:] |= cells
-        try:
-            verts, faces, _, _ = marching_cubes(volume, level=0.0, mask=mask, gradient_direction="descent")
-        except RuntimeError:  # "No surface found at the given iso value."
-            return empty
-        centroid_cell = np.floor(verts[faces].mean(axis=1)).astype(np.int64)
-        centroid_cell = np.clip(centroid_cell, 0, np.array(cells.shape) - 1)
-        keep = cells[centroid_cell[:, 0], centroid_cell[:, 1], centroid_cell[:, 2]]
-        colors = None
-        if self.color is not None:
-            color_grid = self.color.reshape(*dims, 3).cpu().numpy()[sl]
-            colors = np.clip(_trilinear(color_grid, verts), 0.0, 1.0)
-        world = self.origin + (verts.astype(np.float64) + c0) * self.voxel_size
-        mesh = TriangleMesh(world, faces[keep].astype(np.int64), colors)
-        return mesh.compact()
-
-
-def _trilinear(grid: np.ndarray, coords: np.ndarray) -> np.ndarray:
-    """Sample grid [X, Y, Z, C] at float index coords [N, 3] trilinearly (clamped at the border)."""
-    shape = np.array(grid.shape[:3])
-    base = np.clip(np.floor(coords).astype(np.int64), 0, shape - 2)
-    frac = np.clip(coords - base, 0.0, 1.0)
-    out = np.zeros((len(coords), grid.shape[3]), dtype=np.float64)
-    for dx in (0, 1):
-        wx = frac[:, 0] if dx else 1.0 - frac[:, 0]
-        for dy in (0, 1):
-            wy = frac[:, 1] if dy else 1.0 - frac[:, 1]
-            for dz in (0, 1):
-                wz = frac[:, 2] if dz else 1.0 - frac[:, 2]
-                out += (wx * wy * wz)[:, None] * grid[base[:, 0] + dx, base[:, 1] + dy, base[:, 2] + dz]
-    return out
-
-
-# Bytes per voxel: on the device tsdf + weight + colour (float32); on the host during extraction the same
-# copies plus masks and the marching-cubes volume.
-DEVICE_BYTES_PER_VOXEL = 20
-HOST_BYTES_PER_VOXEL = 48
+# Host bytes per allocated block beyond its storage: the extracted mesh (about 100 faces and their
+# vertices per block that the surface crosses, float64 with colours) and the extraction temporaries.
+HOST_MESH_BYTES_PER_BLOCK = 8192
 
 
 def available_host_bytes() -> int:
@@ -226,19 +83,89 @@ def available_host_bytes() -> int:
     return int(psutil.virtual_memory().available)
 
 
-def default_max_voxels(device: torch.device, host_bytes: Optional[int] = None,
-                       device_bytes: Optional[int] = None) -> int:
-    """Largest dense grid that fits in half the free memory of the host and, on CUDA, of the device.
+def default_max_blocks(device: torch.device, feature_dim: int, block_size: int = 8,
+                       host_bytes: Optional[int] = None, device_bytes: Optional[int] = None) -> int:
+    """Most voxel blocks that fit in half the free memory of the host and, on CUDA, of the device.
 
-    host_bytes / device_bytes override the measured free memory (tests).
+    On the CPU a block costs its storage plus the mesh it yields; on CUDA the storage is on the device and
+    only the mesh on the host. host_bytes / device_bytes override the measured free memory (tests).
     """
+    storage = block_bytes(block_size, feature_dim)
     host = available_host_bytes() if host_bytes is None else host_bytes
-    budget = host // 2 // HOST_BYTES_PER_VOXEL
     if device_bytes is None and device.type == "cuda":
         device_bytes = torch.cuda.mem_get_info(device)[0]
-    if device_bytes is not None:
-        budget = min(budget, device_bytes // 2 // DEVICE_BYTES_PER_VOXEL)
-    return int(budget)
+    if device_bytes is None:  # storage on the host
+        return int(host // 2 // (storage + HOST_MESH_BYTES_PER_BLOCK))
+    return int(min(host // 2 // HOST_MESH_BYTES_PER_BLOCK, device_bytes // 2 // storage))
+
+
+def _band_keys(volume: BlockTSDFVolume, frames: Sequence[DepthFrame], depth_trunc: float, crop_box,
+               progress: bool) -> torch.Tensor:
+    """Distinct keys of the blocks within the truncation band of any frame (and meeting the crop box)."""
+    keys = torch.zeros(0, dtype=torch.int64, device=volume.device)
+    pending: list[torch.Tensor] = []
+    for frame in tqdm(frames, desc="TSDF blocks", disable=not progress, leave=False):
+        pending.append(volume.band_keys(frame, depth_trunc))
+        if sum(len(p) for p in pending) > 4 * max(len(keys), 1 << 16):  # merge now and then: bounded memory
+            keys, pending = torch.unique(torch.cat([keys, *pending])), []
+    keys = torch.unique(torch.cat([keys, *pending]))
+    box = parse_crop_box(crop_box)
+    if box is not None and len(keys):
+        lo = unpack_keys(keys).double() * volume.block_length
+        inside = torch.ones(len(keys), dtype=torch.bool, device=keys.device)
+        for a in range(3):
+            inside &= (lo[:, a] + volume.block_length > box[0][a]) & (lo[:, a] < box[1][a])
+        keys = keys[inside]
+    return keys
+
+
+def build_block_volume(
+    frames: Sequence[DepthFrame],
+    voxel_size: float,
+    sdf_trunc: float,
+    depth_trunc: float,
+    device: Optional[str | torch.device] = "auto",
+    crop_box=None,
+    progress: bool = True,
+    max_blocks: Optional[int] = None,
+    block_size: int = 8,
+) -> BlockTSDFVolume:
+    """Allocate the blocks of the truncation band of all frames, then integrate every frame (colour as a
+    3-channel feature when every frame has rgb).
+
+    Raises ValueError, before integrating anything, when the band needs more than `max_blocks` voxel
+    blocks (default: what fits in half the free device and host memory, `default_max_blocks`).
+    """
+    dev = resolve_device(device)
+    with_color = all(f.rgb is not None for f in frames)
+    feature_dim = 3 if with_color else 0
+    limit_source = "given"
+    if max_blocks is None:
+        max_blocks, limit_source = default_max_blocks(dev, feature_dim, block_size), "half the free memory"
+    volume = BlockTSDFVolume(voxel_size, sdf_trunc, feature_dim, dev, block_size)
+    keys = _band_keys(volume, frames, depth_trunc, crop_box, progress)
+    n = len(keys)
+    if n > max_blocks:
+        gb = n * block_bytes(block_size, feature_dim) / 1e9
+        raise ValueError(
+            f"TSDF needs {n} voxel blocks of {block_size}^3 ({n * block_size**3:.3g} voxels, {gb:.2f} GB) for the "
+            f"surface band of {len(frames)} views at voxel_size {voxel_size}, which exceeds max_blocks={max_blocks} "
+            f"({limit_source}); use a larger voxel_size, a crop_box, a smaller depth_trunc or, where memory "
+            "allows, a larger max_blocks (ns-export atlasgs-mesh --max-blocks)"
+        )
+    volume.allocate(keys)
+    del keys
+    for frame in tqdm(frames, desc=f"TSDF fusion (torch, {dev.type})", disable=not progress, leave=False):
+        rgb = None if not with_color else torch.from_numpy(np.ascontiguousarray(frame.rgb))
+        volume.integrate(frame, depth_trunc, rgb)
+    return volume
+
+
+def volume_mesh(volume: BlockTSDFVolume) -> TriangleMesh:
+    """The volume's zero level set as a mesh; the first three feature channels become vertex colours."""
+    verts, faces, features = extract_block_mesh(volume)
+    colors = None if features is None else np.clip(features[:, :3], 0.0, 1.0)
+    return TriangleMesh(verts, faces, colors)
 
 
 def fuse_tsdf_torch(
@@ -249,34 +176,11 @@ def fuse_tsdf_torch(
     device: Optional[str | torch.device] = "auto",
     crop_box=None,
     progress: bool = True,
-    max_voxels: Optional[int] = None,
+    max_blocks: Optional[int] = None,
+    block_size: int = 8,
 ) -> TriangleMesh:
-    """Fuse depth frames into a mesh with the dense torch TSDF (see module docstring).
-
-    Raises ValueError when the grid would exceed `max_voxels` (default: what fits in half the free
-    device and host memory, `default_max_voxels`).
-    """
-    dev = resolve_device(device)
-    limit_source = "given"
-    if max_voxels is None:
-        max_voxels, limit_source = default_max_voxels(dev), "half the free memory"
-    bounds = fused_bounds(frames, depth_trunc, pad=sdf_trunc + voxel_size, crop_box=crop_box)
-    if bounds is None:
-        return TriangleMesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
-    lo, hi = bounds
-    # Put voxel centres on open3d's lattice ((i + 0.5) * voxel_size) so both backends sample alike.
-    lo = (np.floor(lo / voxel_size - 0.5) + 0.5) * voxel_size
-    dims = tuple(int(math.ceil((hi[a] - lo[a]) / voxel_size)) + 1 for a in range(3))
-    n = int(np.prod(dims))
-    if n > max_voxels:
-        raise ValueError(
-            f"TSDF grid {dims[0]}x{dims[1]}x{dims[2]} = {n:.3g} voxels at voxel_size {voxel_size} over the box "
-            f"{np.round(lo, 3).tolist()}..{np.round(hi, 3).tolist()} exceeds max_voxels={max_voxels:.3g} "
-            f"({limit_source}); use a larger voxel_size, a crop_box, a smaller depth_trunc or, where memory "
-            "allows, a larger max_voxels (ns-export atlasgs-mesh --max-voxels)"
-        )
-    with_color = all(f.rgb is not None for f in frames)
-    volume = TorchTSDFVolume(lo, dims, voxel_size, sdf_trunc, with_color, dev)
-    for frame in tqdm(frames, desc=f"TSDF fusion (torch, {dev.type})", disable=not progress, leave=False):
-        volume.integrate(frame, depth_trunc)
-    return volume.extract_mesh()
+    """Fuse depth frames into a mesh with the block-sparse torch TSDF (`build_block_volume`, `volume_mesh`)."""
+    volume = build_block_volume(frames, voxel_size, sdf_trunc, depth_trunc, device, crop_box, progress,
+                                max_blocks, block_size)
+    logger.info("torch TSDF: %d blocks of %d^3 voxels", volume.num_blocks, block_size)
+    return volume_mesh(volume)
