@@ -112,42 +112,39 @@ def test_backends_agree_on_room_depth(room):
     }
     assert res["open3d"]["render_backend"] == "open3d" and res["torch"]["nn_backend"] == "torch"
     for key in ("Acc", "Comp", "CD"):
-        assert abs(res["open3d"][key] - res["torch"][key]) < 0.2, (key, res)
-    assert abs(res["open3d"]["F1"] - res["torch"]["F1"]) < 1.0, res
-    # Same-size outputs: face counts within 10 % of each other.
+        assert abs(res["open3d"][key] - res["torch"][key]) < 0.1, (key, res)
+    assert abs(res["open3d"]["F1"] - res["torch"]["F1"]) < 0.1, res
+    # Same rules (sdf along the ray, all 8 corners observed): face counts within 1 % of each other.
     n_o3d, n_torch = meshes["open3d"].num_faces, meshes["torch"].num_faces
-    assert abs(n_o3d - n_torch) < 0.1 * n_o3d, (n_o3d, n_torch)
+    assert abs(n_o3d - n_torch) < 0.01 * n_o3d, (n_o3d, n_torch)
 
 
-def test_torch_backend_grid_limit_message(room):
+def test_torch_backend_block_limit_message(room):
+    from atlasgs_ns.fusion.tsdf_torch import fuse_tsdf_torch
+
     _, _, frames = room
-    with pytest.raises(ValueError, match="exceeds max_voxels"):
-        from atlasgs_ns.fusion.tsdf_torch import fuse_tsdf_torch
+    with pytest.raises(ValueError, match=r"TSDF needs \d+ voxel blocks of 8\^3 .* exceeds max_blocks=10 \(given\)"):
+        fuse_tsdf_torch(frames, voxel_size=0.01, sdf_trunc=0.05, depth_trunc=10.0, device="cpu", progress=False,
+                        max_blocks=10)
 
-        fuse_tsdf_torch(frames, voxel_size=0.01, sdf_trunc=0.05, depth_trunc=10.0, device="cpu", progress=False, max_voxels=1000)
 
-
-def test_default_grid_limit_follows_free_memory(room):
-    import torch
-
-    from atlasgs_ns.fusion.tsdf_torch import default_max_voxels, fuse_tsdf_torch
+def test_default_block_limit_follows_free_memory(room, monkeypatch):
+    import atlasgs_ns.fusion.tsdf_torch as tsdf_torch
+    from atlasgs_ns.fusion.tsdf_torch import default_max_blocks, fuse_tsdf_torch
 
     cpu = torch.device("cpu")
-    # half of 48 GB of host memory at 48 bytes per voxel; the device budget binds when it is smaller
-    assert default_max_voxels(cpu, host_bytes=48 * 10**9) == 5 * 10**8
-    assert default_max_voxels(cpu, host_bytes=48 * 10**9, device_bytes=2 * 10**9) == 5 * 10**7
-    assert default_max_voxels(cpu) > 0  # measured on this machine
+    # a block with colour: 512 voxels x 5 float32 = 10240 bytes, plus 8192 bytes of mesh on the host
+    assert default_max_blocks(cpu, feature_dim=3, host_bytes=48 * 10**9) == 24 * 10**9 // (10240 + 8192)
+    assert default_max_blocks(cpu, feature_dim=0, host_bytes=48 * 10**9) == 24 * 10**9 // (4096 + 8192)
+    # storage on the device: the device budget binds when it is the smaller one
+    assert default_max_blocks(cpu, 3, host_bytes=48 * 10**9, device_bytes=2 * 10**9) == 10**9 // 10240
+    assert default_max_blocks(cpu, 3) > 0  # measured on this machine
     _, _, frames = room
-    # with no max_voxels the limit comes from the memory: a tiny host budget refuses the grid, a normal one fuses it
-    import atlasgs_ns.fusion.tsdf_torch as tsdf_torch
-
-    original = tsdf_torch.available_host_bytes
-    try:
-        tsdf_torch.available_host_bytes = lambda: 2 * 48 * 1000
-        with pytest.raises(ValueError, match="--max-voxels"):
-            fuse_tsdf_torch(frames, voxel_size=0.01, sdf_trunc=0.05, depth_trunc=10.0, device="cpu", progress=False)
-    finally:
-        tsdf_torch.available_host_bytes = original
+    # with no max_blocks the limit comes from the memory: a tiny host budget refuses the band, a normal one fuses it
+    monkeypatch.setattr(tsdf_torch, "available_host_bytes", lambda: 2 * 18432 * 100)
+    with pytest.raises(ValueError, match=r"exceeds max_blocks=100 \(half the free memory\).*--max-blocks"):
+        fuse_tsdf_torch(frames, voxel_size=0.01, sdf_trunc=0.05, depth_trunc=10.0, device="cpu", progress=False)
+    monkeypatch.undo()
     mesh = fuse_tsdf_torch(frames, voxel_size=0.05, sdf_trunc=0.2, depth_trunc=10.0, device="cpu", progress=False)
     assert not mesh.is_empty()
 

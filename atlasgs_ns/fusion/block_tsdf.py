@@ -5,10 +5,11 @@ Voxels are stored in cubic blocks of `block_size`^3; block (bx, by, bz) holds th
 block_size * (bx, by, bz) + [0, block_size)^3. Only blocks within `sdf_trunc` (per axis) of a depth
 sample are allocated, so memory and time follow the observed surface, not its bounding box.
 
-Integration rules are those of open3d's legacy `ScalableTSDFVolume`: a voxel centre p projects to pixel
-(floor(u), floor(v)) of a frame with valid depth d; with sdf = d - z_cam(p), voxels with sdf > -sdf_trunc
-get tsdf = min(1, sdf / sdf_trunc) folded into a running average with weight 1 per observation. Every
-frame updates every allocated voxel it sees, as a dense grid would. Per-voxel features (colour now,
+Integration rules are those of open3d's legacy `ScalableTSDFVolume` (0.19): a voxel centre p projects to
+pixel (floor(u), floor(v)) of a frame with valid depth d; with sdf = (d - z_cam(p)) * |r|, the distance
+along the pixel's ray (r = ((u_c - cx) / fx, (v_c - cy) / fy, 1) at the pixel centre), voxels with
+sdf > -sdf_trunc get tsdf = min(1, sdf / sdf_trunc) folded into a running average with weight 1 per
+observation. Every frame updates every allocated voxel it sees, as a dense grid would. Per-voxel features (colour now,
 class probabilities later: any `C` channels) are averaged with the same weights.
 """
 
@@ -166,6 +167,10 @@ class BlockTSDFVolume:
         K = frame.K
         fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
         rows = self._visible_blocks(depth, K, R, t)
+        # Length of each pixel's ray per unit of depth: open3d measures the sdf along the ray, not in z.
+        xn = (torch.arange(W, device=self.device, dtype=torch.float32) + 0.5 - cx) / fx
+        yn = (torch.arange(H, device=self.device, dtype=torch.float32) + 0.5 - cy) / fy
+        ray = torch.sqrt(1.0 + yn[:, None] ** 2 + xn[None, :] ** 2).reshape(-1)  # [H * W]
         depth_flat = depth.reshape(-1)
         trunc = self.sdf_trunc
         # Camera coordinates of a voxel = camera coordinates of its block's corner (float64, then float32)
@@ -182,7 +187,7 @@ class BlockTSDFVolume:
             ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
             pix = v.clamp(0, H - 1).long() * W + u.clamp(0, W - 1).long()
             d = depth_flat[pix]
-            sdf = d - z
+            sdf = (d - z) * ray[pix]
             ok &= (d > 0) & (sdf > -trunc)
             obs = torch.clamp(sdf / trunc, max=1.0)
             w = self.weight[r]
