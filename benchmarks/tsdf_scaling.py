@@ -59,8 +59,9 @@ def l_room_mesh():
     return concatenate_meshes(parts)
 
 
-def l_room_frames(num_views: int, width: int, height: int, seed: int = 0) -> list[DepthFrame]:
-    """Exact depth (and a position-coded colour) of the rotated L-room from cameras along both arms."""
+def l_room_frames(num_views: int, width: int, height: int, seed: int = 0):
+    """Exact depth (and a position-coded colour) of the rotated L-room from cameras along both arms:
+    (frames, cameras, world-frame ground-truth mesh)."""
     from atlasgs_ns.data.synth.cameras import intrinsics, look_at
     from atlasgs_ns.data.synth.world import WorldTransform
     from atlasgs_ns.eval.depth_render import PinholeCamera, render_depth
@@ -89,7 +90,25 @@ def l_room_frames(num_views: int, width: int, height: int, seed: int = 0) -> lis
         rgb = np.zeros((height, width, 3), np.float32)
         rgb[frame.clean_depth(100.0) > 0] = (np.sin(pts * 3.0) * 0.5 + 0.5).astype(np.float32)
         frames.append(DepthFrame(d, cam.K, cam.viewmat, rgb))
-    return frames
+    return frames, cams, mesh
+
+
+def open3d_check(frames, cams, gt, voxel: float, depth_trunc: float) -> list[dict]:
+    """Both backends at one voxel size, scored against the ground-truth mesh (atlasgs-eval-mesh's metrics)."""
+    from atlasgs_ns.eval.mesh_metrics import evaluate_mesh
+    from atlasgs_ns.fusion.fuse import fuse_tsdf
+
+    rows = []
+    for backend in ("open3d", "torch"):
+        t = time.perf_counter()
+        mesh = fuse_tsdf(frames, voxel_size=voxel, depth_trunc=depth_trunc, backend=backend, device="cpu",
+                         progress=False)
+        seconds = time.perf_counter() - t
+        m = evaluate_mesh(mesh, gt, cams, n_samples=200_000, backend="auto", device="cpu")
+        rows.append({"backend": backend, "voxel_m": voxel, "faces": mesh.num_faces, "seconds": round(seconds, 1),
+                     **{k: round(float(m[k]), 3) for k in ("Acc", "Comp", "CD", "F1")}})
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
 
 
 def scene_frames(scene: Path) -> list[DepthFrame]:
@@ -187,6 +206,9 @@ def main() -> None:
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--depth-trunc", type=float, default=8.0)
     parser.add_argument("--scene", type=Path, default=None, help="fuse this synthetic scene's gt/depth instead")
+    parser.add_argument("--open3d-check", type=float, default=None, metavar="VOXEL",
+                        help="also fuse the L-room with open3d and torch at this voxel size and score both against "
+                        "its ground-truth mesh")
     parser.add_argument("--json", type=Path, default=None, help="write the raw results here (never overwritten)")
     parser.add_argument("--worker", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--voxel", type=float, default=0.01, help=argparse.SUPPRESS)
@@ -200,7 +222,10 @@ def main() -> None:
     if args.scene is not None and not (args.scene / "gt/depth").is_dir():
         raise SystemExit(f"{args.scene}: no gt/depth folder (write the scene with atlasgs-make-scene)")
     t = time.perf_counter()
-    frames = scene_frames(args.scene) if args.scene else l_room_frames(args.views, args.width, args.height)
+    if args.scene:
+        frames, cams, gt = scene_frames(args.scene), None, None
+    else:
+        frames, cams, gt = l_room_frames(args.views, args.width, args.height)
     source = str(args.scene) if args.scene else (f"rotated L-room {ROOM_OUTLINE[:, 0].max():g}x"
                                                   f"{ROOM_OUTLINE[:, 1].max():g}x{ROOM_HEIGHT:g} m, "
                                                   f"rotation {ROOM_ROTATION_DEG} deg")
@@ -237,10 +262,18 @@ def main() -> None:
         if "peak_cuda_gb" in r:
             row += f" {r['peak_cuda_gb']} |"
         print(row)
+    check = None
+    if args.open3d_check is not None and gt is not None:
+        check = open3d_check(frames, cams, gt, args.open3d_check, args.depth_trunc)
+        print("\n| backend | voxel | faces | s | Acc cm | Comp cm | CD cm | F1 % |\n|---|---|---|---|---|---|---|---|")
+        for r in check:
+            print(f"| {r['backend']} | {r['voxel_m'] * 100:g} cm | {r['faces']:,} | {r['seconds']} | {r['Acc']} | "
+                  f"{r['Comp']} | {r['CD']} | {r['F1']} |")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         info = {"source": source, "device": args.device, "threads": args.threads, "cpu_count": os.cpu_count(),
-                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "results": results}
+                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "results": results,
+                "open3d_check": check}
         tmp_json = args.json.with_name(f".{args.json.name}.tmp")
         tmp_json.write_text(json.dumps(info, indent=2) + "\n")
         os.replace(tmp_json, args.json)

@@ -16,6 +16,17 @@ for path in (str(REPO_ROOT), str(TESTS_DIR)):
 from scene_factory import write_tiny_scene  # noqa: E402
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch thread for a test module: the test machine's 2 cores are shared and torch's pool thrashes."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture
 def tiny_scene(tmp_path: Path) -> Path:
     """A valid 4-image contract scene (24x32, PNG semantics, npy depth and normal priors, sparse/0 .bin)."""

@@ -15,14 +15,7 @@ from atlasgs_ns.fusion.block_tsdf import BlockTSDFVolume
 from atlasgs_ns.fusion.tsdf_torch import build_block_volume, fused_bounds, volume_mesh
 
 CPU = torch.device("cpu")
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _tilted_viewmat(eye, yaw_pitch_roll_deg) -> np.ndarray:

@@ -26,13 +26,7 @@ BACKENDS = ["open3d", "torch"]
 needs_open3d = pytest.mark.skipif(not open3d_available(), reason="open3d does not import")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    # The test machine's 2 cores are shared; torch's thread pool thrashes under load.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _backend_param(backend):

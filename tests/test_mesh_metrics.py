@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from atlasgs_ns.eval.culling import visible_mask
 from atlasgs_ns.eval.depth_render import PinholeCamera, render_depth
@@ -21,12 +20,7 @@ needs_open3d = pytest.mark.skipif(not open3d_available(), reason="open3d does no
 K = np.array([[100.0, 0, 80], [0, 100.0, 60], [0, 0, 1]])
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
