@@ -8,7 +8,8 @@ Each configuration runs in a fresh subprocess, so its peak memory is its own: pe
 the CPU, torch.cuda.max_memory_allocated on CUDA, both also given above the process's baseline after
 the frames were loaded. "box x k" adds two 4 x 4 pixel floaters (each seen by one extra small view) at
 opposite corners of a box k times the room's box per axis: the same surface, a k^3 larger bounding box.
-"dense voxels" is the grid the dense backend this replaces would have needed over that box.
+"dense voxels" is the grid the dense backend this replaces would have needed over that box. Times are wall
+seconds and, in brackets, the process's CPU seconds (what a shared machine's load does not inflate).
 
     python benchmarks/tsdf_scaling.py --threads 1 --json benchmarks/results/2026-12-16_tsdf_scaling_cpu.json
     python benchmarks/tsdf_scaling.py --device cuda --scene SCENE --voxels 0.01 --box-factors 1
@@ -171,19 +172,20 @@ def run_worker(args) -> None:
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats(dev)
         base_dev = torch.cuda.memory_allocated(dev)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     volume = build_block_volume(frames, args.voxel, sdf_trunc, args.depth_trunc, device=dev, progress=False)
     if dev.type == "cuda":
         torch.cuda.synchronize()
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     mesh = volume_mesh(volume)
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), time.process_time()
     result = {
         "voxel_m": args.voxel, "box_factor": args.box_factor, "views": len(frames), "device": str(dev),
         "blocks": volume.num_blocks, "allocated_voxels": volume.num_blocks * volume.block_size**3,
         "dense_voxels": dense_voxels(frames, args.voxel, sdf_trunc, args.depth_trunc),
         "faces": mesh.num_faces, "fuse_s": round(t1 - t0, 2), "extract_s": round(t2 - t1, 2),
-        "total_s": round(t2 - t0, 2),
+        "total_s": round(t2 - t0, 2), "fuse_cpu_s": round(c1 - c0, 2), "extract_cpu_s": round(c2 - c1, 2),
+        "total_cpu_s": round(c2 - c0, 2),
         "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9, 3),
         "baseline_rss_gb": round(base_rss / 1e9, 3),
     }
@@ -251,14 +253,16 @@ def main() -> None:
             res = json.loads(lines[-1][len("RESULT "):])
             results.append(res)
             print(json.dumps(res), flush=True)
-    header = ("| voxel | box | views | blocks | allocated voxels | dense voxels | faces | fuse s | extract s | "
-              "total s | peak RSS GB (baseline) |" + (" peak CUDA GB |" if args.device.startswith("cuda") else ""))
+    header = ("| voxel | box | views | blocks | allocated voxels | dense voxels | faces | fuse s (CPU s) | "
+              "extract s (CPU s) | total s (CPU s) | peak RSS GB (baseline) |"
+              + (" peak CUDA GB |" if args.device.startswith("cuda") else ""))
     print("\n" + header)
     print("|" + "---|" * (header.count("|") - 1))
     for r in results:
         row = (f"| {r['voxel_m'] * 100:g} cm | x{r['box_factor']:g} | {r['views']} | {r['blocks']:,} | "
-               f"{r['allocated_voxels']:.3g} | {r['dense_voxels']:.3g} | {r['faces']:,} | {r['fuse_s']} | "
-               f"{r['extract_s']} | {r['total_s']} | {r['peak_rss_gb']} ({r['baseline_rss_gb']}) |")
+               f"{r['allocated_voxels']:.3g} | {r['dense_voxels']:.3g} | {r['faces']:,} | {r['fuse_s']} ({r['fuse_cpu_s']}) | "
+               f"{r['extract_s']} ({r['extract_cpu_s']}) | {r['total_s']} ({r['total_cpu_s']}) | "
+               f"{r['peak_rss_gb']} ({r['baseline_rss_gb']}) |")
         if "peak_cuda_gb" in r:
             row += f" {r['peak_cuda_gb']} |"
         print(row)

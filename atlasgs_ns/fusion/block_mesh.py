@@ -37,12 +37,12 @@ def marching_cubes_observed(tsdf: np.ndarray, observed: np.ndarray) -> tuple[np.
     """Zero level set of tsdf [X, Y, Z] over the fully observed cells: verts [V, 3] (voxel index units), faces [F, 3]."""
     from skimage.measure import marching_cubes
 
-    cells = cells_observed(observed)
     none = (np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
-    if not cells.any():
-        return none
     volume = np.where(observed, tsdf, 1.0).astype(np.float32)
     if not (volume.min() < 0.0 < volume.max()):
+        return none
+    cells = cells_observed(observed)
+    if not cells.any():
         return none
     # skimage's mask marks cubes by one of their corners (which one differs between versions), so mark both
     # the low and the high corner; the exact cell test below decides.
@@ -72,24 +72,36 @@ def trilinear(grid: np.ndarray, coords: np.ndarray) -> np.ndarray:
 
 
 def _crossing_chunks(volume: BlockTSDFVolume, chunk_blocks: int) -> Int64[torch.Tensor, "c 3"]:
-    """Chunks whose cells may cross zero: those holding, or touching from below, a block with an observed
-    negative voxel."""
+    """Chunks whose cells may cross zero: those holding a block with an observed negative voxel, and the
+    chunks below such a block when it starts its chunk (their last cell layer reaches into it)."""
     negative = ((volume.tsdf < 0) & (volume.weight > 0)).any(dim=1)
     coords = volume.index.coords[negative]
     if len(coords) == 0:
         return coords
     shifts = torch.tensor(list(itertools.product((0, 1), repeat=3)), dtype=torch.int64, device=coords.device)
-    chunks = torch.div(coords[:, None, :] - shifts[None], chunk_blocks, rounding_mode="floor").reshape(-1, 3)
+    first = torch.remainder(coords, chunk_blocks) == 0  # [b, 3]
+    reaches = ((shifts[None] == 0) | first[:, None, :]).all(dim=2)  # [b, 8]
+    chunks = torch.div(coords[:, None, :] - shifts[None], chunk_blocks, rounding_mode="floor")[reaches]
     return unpack_keys(torch.unique(pack_keys(chunks)))
 
 
-def _gather(rows: torch.Tensor, valid: torch.Tensor, store: torch.Tensor, fill: float, g: int, n: int, size: int):
-    """Dense [c, size, size, size, ...] arrays of a chunk batch from block rows [c, g^3] of store [B, n^3, ...]."""
-    data = store[rows.clamp(min=0)]
-    data[~valid] = fill
-    c, tail = data.shape[0], data.shape[3:]
-    data = data.reshape(c, g, g, g, n, n, n, *tail).permute(0, 1, 4, 2, 5, 3, 6, *range(7, 7 + len(tail)))
-    return data.reshape(c, g * n, g * n, g * n, *tail)[:, :size, :size, :size]
+def _dense_chunks(rows: torch.Tensor, store: torch.Tensor, fill: float, chunk_blocks: int, n: int,
+                  size: int) -> torch.Tensor:
+    """Dense [c, size, size, size, ...] arrays of a chunk batch from store [B, n^3, ...]; rows [c, (G+1)^3] are
+    the store rows of each chunk's blocks and of the next block layer (-1: unallocated, filled with `fill`).
+    Of that layer only the voxels inside the chunk's `size` are gathered."""
+    c, tail = rows.shape[0], store.shape[2:]
+    out = torch.full((c, size, size, size, *tail), fill, dtype=store.dtype, device=store.device)
+    local = torch.arange(n**3, device=store.device).reshape(n, n, n)
+    for k, pos in enumerate(itertools.product(range(chunk_blocks + 1), repeat=3)):
+        ext = [min(n, size - p * n) for p in pos]
+        voxels = local[:ext[0], :ext[1], :ext[2]].reshape(-1)
+        r = rows[:, k]
+        vals = store[r.clamp(min=0)[:, None], voxels[None, :]]  # [c, m, ...]
+        vals[r < 0] = fill
+        out[:, pos[0] * n:pos[0] * n + ext[0], pos[1] * n:pos[1] * n + ext[1], pos[2] * n:pos[2] * n + ext[2]] = (
+            vals.reshape(c, *ext, *tail))
+    return out
 
 
 def extract_block_mesh(
@@ -106,16 +118,15 @@ def extract_block_mesh(
     offsets = torch.tensor(list(itertools.product(range(g), repeat=3)), dtype=torch.int64, device=chunks.device)
     verts_all, faces_all, feats_all, boundary_all = [], [], [], []
     n_verts = 0
-    batch = max(1, _BATCH_VOXELS // g**3 // n**3)
+    batch = max(1, _BATCH_VOXELS // size**3)
     for start in range(0, len(chunks), batch):
         ch = chunks[start:start + batch]
         rows = volume.index.lookup((ch[:, None, :] * chunk_blocks + offsets[None]).reshape(-1, 3)).reshape(len(ch), -1)
-        valid = rows >= 0
-        tsdf = _gather(rows, valid, volume.tsdf, 1.0, g, n, size).cpu().numpy()
-        observed = (_gather(rows, valid, volume.weight, 0.0, g, n, size) > 0).cpu().numpy()
+        tsdf = _dense_chunks(rows, volume.tsdf, 1.0, chunk_blocks, n, size).cpu().numpy()
+        observed = (_dense_chunks(rows, volume.weight, 0.0, chunk_blocks, n, size) > 0).cpu().numpy()
         feats = None
         if volume.features is not None:
-            feats = _gather(rows, valid, volume.features, 0.0, g, n, size).cpu().numpy()
+            feats = _dense_chunks(rows, volume.features, 0.0, chunk_blocks, n, size).cpu().numpy()
         origin = (ch * (chunk_blocks * n)).cpu().numpy().astype(np.float64)
         for i in range(len(ch)):
             verts, faces = marching_cubes_observed(tsdf[i], observed[i])
