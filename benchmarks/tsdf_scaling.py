@@ -55,7 +55,8 @@ def l_room_mesh():
         pts, tris = tessellate_convex_polygon(arm.astype(float), 0.5)
         parts.append(TriangleMesh(np.c_[pts, np.zeros(len(pts))], tris))  # floor, normal +z
         parts.append(TriangleMesh(np.c_[pts, np.full(len(pts), ROOM_HEIGHT)], tris[:, ::-1]))  # ceiling, -z
-    for lo, hi in (([0.3, 0.3, 0], [1.5, 0.9, 0.8]), ([5.5, 2.6, 0], [6.7, 3.2, 0.45]), ([0.3, 5.0, 0], [0.9, 6.6, 1.9])):
+    boxes = (([0.3, 0.3, 0], [1.5, 0.9, 0.8]), ([5.5, 2.6, 0], [6.7, 3.2, 0.45]), ([0.3, 5.0, 0], [0.9, 6.6, 1.9]))
+    for lo, hi in boxes:
         parts.append(box_mesh(lo, hi, cell=0.25))
     return concatenate_meshes(parts)
 
@@ -260,8 +261,8 @@ def main() -> None:
     print("|" + "---|" * (header.count("|") - 1))
     for r in results:
         row = (f"| {r['voxel_m'] * 100:g} cm | x{r['box_factor']:g} | {r['views']} | {r['blocks']:,} | "
-               f"{r['allocated_voxels']:.3g} | {r['dense_voxels']:.3g} | {r['faces']:,} | {r['fuse_s']} ({r['fuse_cpu_s']}) | "
-               f"{r['extract_s']} ({r['extract_cpu_s']}) | {r['total_s']} ({r['total_cpu_s']}) | "
+               f"{r['allocated_voxels']:.3g} | {r['dense_voxels']:.3g} | {r['faces']:,} | "
+               f"{r['fuse_s']} ({r['fuse_cpu_s']}) | {r['extract_s']} ({r['extract_cpu_s']}) | {r['total_s']} ({r['total_cpu_s']}) | "
                f"{r['peak_rss_gb']} ({r['baseline_rss_gb']}) |")
         if "peak_cuda_gb" in r:
             row += f" {r['peak_cuda_gb']} |"

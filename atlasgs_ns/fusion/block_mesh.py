@@ -34,7 +34,8 @@ def cells_observed(observed: np.ndarray) -> np.ndarray:
 
 
 def marching_cubes_observed(tsdf: np.ndarray, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Zero level set of tsdf [X, Y, Z] over the fully observed cells: verts [V, 3] (voxel index units), faces [F, 3]."""
+    """Zero level set of tsdf [X, Y, Z] over the fully observed cells: verts [V, 3] (voxel index units) and
+    faces [F, 3]."""
     from skimage.measure import marching_cubes
 
     none = (np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))

@@ -9,8 +9,8 @@ Integration rules are those of open3d's legacy `ScalableTSDFVolume` (0.19): a vo
 pixel (floor(u), floor(v)) of a frame with valid depth d; with sdf = (d - z_cam(p)) * |r|, the distance
 along the pixel's ray (r = ((u_c - cx) / fx, (v_c - cy) / fy, 1) at the pixel centre), voxels with
 sdf > -sdf_trunc get tsdf = min(1, sdf / sdf_trunc) folded into a running average with weight 1 per
-observation. Every frame updates every allocated voxel it sees, as a dense grid would. Per-voxel features (colour now,
-class probabilities later: any `C` channels) are averaged with the same weights.
+observation. Every frame updates every allocated voxel it sees, as a dense grid would. Per-voxel features
+(colour now, class probabilities later: any `C` channels) are averaged with the same weights.
 """
 
 from __future__ import annotations

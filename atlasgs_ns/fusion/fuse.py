@@ -48,7 +48,7 @@ def fuse_tsdf(
     voxel_size: metres; sdf_trunc: truncation in metres (default 5 voxels); depth_trunc: depth
     beyond this (metres) is ignored; device: torch backend only ('auto' = CUDA if available);
     crop_box: ((xmin, ymin, zmin), (xmax, ymax, zmax)) keeps faces inside it (the torch backend
-    also limits its grid to it); min_cluster_triangles: drop connected components with fewer faces;
+    also allocates only the blocks that meet it); min_cluster_triangles: drop connected components with fewer faces;
     max_blocks: torch backend's limit on allocated 8^3 voxel blocks (default: half the free device and host
     memory).
     """
