@@ -262,8 +262,8 @@ def main() -> None:
     for r in results:
         row = (f"| {r['voxel_m'] * 100:g} cm | x{r['box_factor']:g} | {r['views']} | {r['blocks']:,} | "
                f"{r['allocated_voxels']:.3g} | {r['dense_voxels']:.3g} | {r['faces']:,} | "
-               f"{r['fuse_s']} ({r['fuse_cpu_s']}) | {r['extract_s']} ({r['extract_cpu_s']}) | {r['total_s']} ({r['total_cpu_s']}) | "
-               f"{r['peak_rss_gb']} ({r['baseline_rss_gb']}) |")
+               f"{r['fuse_s']} ({r['fuse_cpu_s']}) | {r['extract_s']} ({r['extract_cpu_s']}) | "
+               f"{r['total_s']} ({r['total_cpu_s']}) | {r['peak_rss_gb']} ({r['baseline_rss_gb']}) |")
         if "peak_cuda_gb" in r:
             row += f" {r['peak_cuda_gb']} |"
         print(row)
