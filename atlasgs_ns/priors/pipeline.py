@@ -236,13 +236,19 @@ def _run_semantics(config: PriorsConfig, images: Dict[str, Path], plan: _Plan, d
     return result
 
 
+def check_model_folders(config: PriorsConfig, tasks: Sequence[str]) -> None:
+    """MissingWeightsError unless the model folder of every task in `tasks` that loads one is complete
+    (callers such as atlasgs-process-data check this before their own long work)."""
+    if "depth" in tasks:
+        check_model_folder(config.depth_folder(), DEFAULT_DEPTH_REPO, "--depth-model")
+    if "semantics" in tasks:
+        check_model_folder(config.semantics_folder(), DEFAULT_SEMANTICS_REPO, "--semantics-model")
+
+
 def _check_models(config: PriorsConfig, plans: Dict[str, _Plan], images: Dict[str, Path]) -> None:
     """Fails before any computation when a needed model folder or depth prior is missing."""
     scene = Path(config.scene)
-    if "depth" in plans and plans["depth"].todo:
-        check_model_folder(config.depth_folder(), DEFAULT_DEPTH_REPO, "--depth-model")
-    if "semantics" in plans and plans["semantics"].todo:
-        check_model_folder(config.semantics_folder(), DEFAULT_SEMANTICS_REPO, "--semantics-model")
+    check_model_folders(config, [task for task, plan in plans.items() if plan.todo])
     if "normals" in plans and plans["normals"].todo and config.normal_model is None:
         folder = scene / contract.DEPTH_DIR
         have = set(contract.list_map_files(folder)) if folder.is_dir() else set()
