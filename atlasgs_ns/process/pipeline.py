@@ -296,7 +296,7 @@ class Processor:
                   "scale": {"scale": scale.scale, "source": scale.source, "details": scale.details},
                   "input": str(self.input.resolve())}
         self._write_scene_json(record, scale.scale is not None)
-        self.log(f"[alignment] up axis from {up.source}" + (f" ({up.floor_inliers} floor points)" if up.floor_inliers else "")
+        self.log(f"[alignment] up axis from {up.source}" + (f" ({up.plane_inliers} points on it)" if up.plane_inliers else "")
                  + ("; +z is up, floor at z = 0" if up.floor_height is not None else "; +z is up" if up.up is not None else ""))
         for line in scale.lines():
             self.log("[alignment] " + line)
