@@ -90,9 +90,14 @@ def extract(database: Path, image_dir: Path, names: Sequence[str], options: SfmO
                                           reader_options=reader, extraction_options=extraction,
                                           device=pycolmap.Device.cpu),
         lambda: count_rows(database, "keypoints"), len(names), "features", "img", progress)
+    return _database_count(database, "num_keypoints")
+
+
+def _database_count(database: Path, method: str) -> int:
+    """One of pycolmap.Database's counters (num_keypoints, num_verified_image_pairs, ...)."""
     db = pycolmap.Database.open(database)
     try:
-        return int(db.num_keypoints())
+        return int(getattr(db, method)())
     finally:
         db.close()
 
@@ -140,11 +145,7 @@ def match(database: Path, pairs: Sequence[Tuple[str, str]], work_dir: Path, opti
         lambda: pycolmap.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
                                            device=pycolmap.Device.cpu),
         lambda: count_rows(database, "matches"), len(pairs), "matching", "pair", progress)
-    db = pycolmap.Database.open(database)
-    try:
-        return int(db.num_verified_image_pairs())
-    finally:
-        db.close()
+    return _database_count(database, "num_verified_image_pairs")
 
 
 def map_images(database: Path, image_dir: Path, work_dir: Path, names: Sequence[str], options: SfmOptions,
