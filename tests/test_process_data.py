@@ -20,7 +20,7 @@ from atlasgs_ns.process import frames, sfm
 from atlasgs_ns.process.cli import main
 from atlasgs_ns.process.compare import compare_cameras
 from atlasgs_ns.process.pipeline import ProcessOptions, ScaleWarning, process
-from atlasgs_ns.process.scale import parse_points, scale_from_points
+from atlasgs_ns.process.scale import parse_points, scale_from_metric_depth, scale_from_points
 from atlasgs_ns.process.state import STATE_FILE
 
 
@@ -245,7 +245,8 @@ def test_resume_reruns_only_changed_stages(processed, tmp_path):
 
 
 def test_scale_from_two_image_points(processed):
-    """Two triangulated keypoints in two views; their true distance comes from the true depth and poses."""
+    """Two triangulated keypoints in two views (pixels of the SfM images, here the input size); their true
+    distance comes from the true depth and poses."""
     truth = processed["truth"]
     distorted = pycolmap.Reconstruction(str(processed["out"] / "_work/model"))
     true_rec = pycolmap.Reconstruction(str(truth / "sparse/0"))
@@ -261,7 +262,21 @@ def test_scale_from_two_image_points(processed):
         picks.append((name, xy, (np.linalg.inv(pose) @ np.append(cam_point, 1.0))[:3]))
     metres = float(np.linalg.norm(picks[0][2] - picks[1][2]))
     spec = " ".join(f"{n}:{xy[0]:.2f},{xy[1]:.2f}" for n, xy, _ in picks) + f" {metres:.4f}"
-    hw = {n: (240, 320) for n in processed["result"].results["images"]["names"]}
-    estimate = scale_from_points(distorted, spec, hw)
+    estimate = scale_from_points(distorted, spec)
     metric = processed["result"].results["alignment"]["scale"]["scale"]
     assert abs(estimate.scale / metric - 1.0) < 0.03
+
+
+def test_metric_depth_maps_at_the_original_size(processed, tmp_path):
+    """Depth maps are read at the input photo's size while SfM saw a resized copy: keypoints are mapped
+    between the two (here: maps at twice the SfM size give the same scale)."""
+    distorted = pycolmap.Reconstruction(str(processed["out"] / "_work/model"))
+    for path in (processed["truth"] / "gt/depth").glob("*.npy"):
+        np.save(tmp_path / path.name, cv2.resize(np.load(path), (640, 480), interpolation=cv2.INTER_NEAREST))
+    names = processed["result"].results["images"]["names"]
+    estimate = scale_from_metric_depth(distorted, tmp_path, {n: (480, 640) for n in names})
+    metric = processed["result"].results["alignment"]["scale"]["scale"]
+    assert abs(estimate.scale / metric - 1.0) < 0.01
+    assert estimate.details["images_used"] == TINY_VIEWS
+    with pytest.raises(SceneDataError, match="wrong size"):
+        scale_from_metric_depth(distorted, tmp_path, {n: (240, 320) for n in names})

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Optional, Sequence
+from typing import Annotated, Literal, Optional, Sequence
 
 import tyro
 
@@ -20,9 +20,9 @@ class ProcessDataArgs:
     """Turn a video or a folder of photos into a scene: frames, pycolmap SfM, undistortion, up axis, metric
     scale, priors and a final atlasgs-check-data. Re-running resumes the finished stages; INPUT is never written."""
 
-    input: tyro.conf.Positional[Path]
+    input: Annotated[tyro.conf.Positional[Path], tyro.conf.arg(metavar="INPUT")]
     """A folder of photos (png/jpg) or a video file (mp4, mov, ...)."""
-    out: tyro.conf.Positional[Path]
+    out: Annotated[tyro.conf.Positional[Path], tyro.conf.arg(metavar="OUT")]
     """Output scene folder (new or empty, or an earlier output of the same INPUT to resume)."""
     max_size: int = 1600
     """Longest image side in pixels after resizing (0 keeps the input size)."""
@@ -35,7 +35,7 @@ class ProcessDataArgs:
     matching: Matching = "auto"
     """auto: sequential (with loop candidates) for a video, exhaustive for up to 150 photos."""
     camera_model: Literal["SIMPLE_RADIAL", "RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE"] = "SIMPLE_RADIAL"
-    """COLMAP camera model estimated by SfM (the output is always undistorted to PINHOLE)."""
+    """COLMAP camera model estimated by SfM (the output is undistorted to PINHOLE; SIMPLE_PINHOLE stays as it is)."""
     camera_per_image: bool = False
     """Photos with different zoom or phones: one camera per image size and EXIF instead of one shared camera."""
     sift_peak_threshold: float = 0.002

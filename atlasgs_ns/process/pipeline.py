@@ -275,7 +275,7 @@ class Processor:
         elif o.scale_from == METRIC_DEPTH:
             scale = scale_from_metric_depth(distorted, Path(o.metric_depth), original_hw)
         elif o.scale_from is not None:
-            scale = scale_from_points(distorted, o.scale_from, original_hw)
+            scale = scale_from_points(distorted, o.scale_from)
         else:
             scale = ScaleEstimate(None, "none")
         up = self._up(distorted) if o.up_axis else UpEstimate(None, "disabled (--no-up-axis)")

@@ -4,7 +4,7 @@ between two image points, or given.
 Metric depth: for every registered image, the ratio of the metric depth at each triangulated keypoint
 to that keypoint's SfM depth (z in the camera frame); the scale is the median over images of the
 per-image medians, and the spread of the per-image medians is reported (a bad prior shows up there).
-Two points "IMG1:x,y IMG2:x,y METRES": each pixel (in the input image's own pixels) is lifted to 3D along
+Two points "IMG1:x,y IMG2:x,y METRES": each pixel (of the image as SfM saw it, in OUT/_work/images) is lifted to 3D along
 its camera ray at the median SfM depth of the triangulated keypoints within `radius_px` of it; the
 scale is METRES over the distance of the two 3D points.
 """
@@ -130,21 +130,20 @@ def scale_from_metric_depth(rec: pycolmap.Reconstruction, folder: Path,
         "relative_spread": float((p90 - p10) / 2 / scale), "per_image": per_image})
 
 
-def lift_point(rec: pycolmap.Reconstruction, point: ImagePoint, original_hw: Dict[str, Tuple[int, int]],
-               radius_px: float = 20.0) -> Tuple[np.ndarray, int]:
-    """3D position [3] (SfM frame) of an image point given in input-image pixels, and the keypoints used."""
+def lift_point(rec: pycolmap.Reconstruction, point: ImagePoint, radius_px: float = 20.0) -> Tuple[np.ndarray, int]:
+    """3D position [3] (SfM frame) of an image point (pixels of the SfM image), and the keypoints used."""
     images = _registered(rec)
     if point.name not in images:
         known = ", ".join(sorted(images)[:5])
         raise SceneDataError(f"--scale-from: image {point.name!r} is not registered in the SfM model (registered: {known}, ...)")
     image = images[point.name]
     camera = rec.cameras[image.camera_id]
-    h0, w0 = original_hw[point.name]
-    xy = np.array([point.xy[0] * camera.width / w0, point.xy[1] * camera.height / h0])
+    xy = np.array(point.xy, dtype=np.float64)
     if not (0 <= xy[0] <= camera.width and 0 <= xy[1] <= camera.height):
-        raise SceneDataError(f"--scale-from: point {point.xy} lies outside {point.name} ({w0}x{h0} pixels)")
+        raise SceneDataError(f"--scale-from: point {point.xy} lies outside {point.name} ({camera.width}x{camera.height} "
+                             "pixels, the size in OUT/_work/images)")
     key_xy, key_z = _observations(rec, image)
-    near = np.linalg.norm(key_xy - xy, axis=1) <= radius_px * camera.width / w0 if len(key_xy) else np.zeros(0, bool)
+    near = np.linalg.norm(key_xy - xy, axis=1) <= radius_px if len(key_xy) else np.zeros(0, bool)
     if not near.any():
         raise SceneDataError(f"--scale-from: no triangulated keypoint within {radius_px:g} px of {point.xy} in "
                              f"{point.name}; pick a textured spot (a corner, a print) that SfM could match")
@@ -154,10 +153,10 @@ def lift_point(rec: pycolmap.Reconstruction, point: ImagePoint, original_hw: Dic
     return world_from_cam[:3, :3] @ (ray * z) + world_from_cam[:3, 3], int(near.sum())
 
 
-def scale_from_points(rec: pycolmap.Reconstruction, spec: str, original_hw: Dict[str, Tuple[int, int]]) -> ScaleEstimate:
+def scale_from_points(rec: pycolmap.Reconstruction, spec: str) -> ScaleEstimate:
     a, b, metres = parse_points(spec)
-    pa, na = lift_point(rec, a, original_hw)
-    pb, nb = lift_point(rec, b, original_hw)
+    pa, na = lift_point(rec, a)
+    pb, nb = lift_point(rec, b)
     distance = float(np.linalg.norm(pa - pb))
     if distance <= 0:
         raise SceneDataError(f"--scale-from: both points land on the same 3D point; pick two points {metres} m apart")
