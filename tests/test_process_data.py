@@ -103,7 +103,7 @@ def _noise_photos(folder: Path, count: int = 4, hw=(96, 128)) -> Path:
     folder.mkdir(parents=True)
     for i in range(count):
         image = np.random.default_rng(i).integers(0, 256, (*hw, 3), dtype=np.uint8)
-        cv2.imwrite(str(folder / f"img_{i}.png"), image)
+        cv2.imwrite(str(folder / f"img_{i:02d}.png"), image)
     return folder
 
 
@@ -280,3 +280,42 @@ def test_metric_depth_maps_at_the_original_size(processed, tmp_path):
     assert estimate.details["images_used"] == TINY_VIEWS
     with pytest.raises(SceneDataError, match="wrong size"):
         scale_from_metric_depth(distorted, tmp_path, {n: (240, 320) for n in names})
+
+
+def test_sequential_pairs_have_neighbours_and_loop_candidates(tmp_path):
+    folder = _noise_photos(tmp_path / "in", count=12, hw=(48, 64))
+    database = tmp_path / "features.db"
+    options = sfm.SfmOptions(num_threads=1, overlap=3, loop_stride=5)
+    sfm.extract(database, folder, sorted(p.name for p in folder.iterdir()), options, frames_progress)
+    pairs = {tuple(sorted((int(a[4:-4]), int(b[4:-4])))) for a, b in sfm.image_pairs(database, "sequential", options)}
+    linear = {(i, j) for i in range(12) for j in range(i + 1, min(i + 4, 12))}
+    quadratic = {(i, i + 4) for i in range(8)}  # offsets 1, 2, 4
+    loops = {(0, 5), (0, 10), (5, 10)}  # every 5th image with every other 5th one
+    assert pairs == linear | quadratic | loops
+    exhaustive = sfm.image_pairs(database, "exhaustive", options)
+    assert len(exhaustive) == 12 * 11 // 2
+    assert sfm.choose_matching("auto", "video", 5) == "sequential"
+    assert sfm.choose_matching("auto", "photos", 40) == "exhaustive"
+    assert sfm.choose_matching("exhaustive", "video", 5) == "exhaustive"
+
+
+def test_priors_stage_runs_atlasgs_priors_on_out(processed, tmp_path, monkeypatch):
+    import atlasgs_ns.priors.pipeline as priors_pipeline
+
+    out = tmp_path / "out"
+    shutil.copytree(processed["out"], out)
+    calls = []
+
+    def fake_compute(config):
+        calls.append(config)
+        return {"depth": priors_pipeline.TaskResult(written=["frame_0000"])}
+
+    monkeypatch.setattr(priors_pipeline, "check_model_folders", lambda config, tasks: None)
+    monkeypatch.setattr(priors_pipeline, "compute_priors", fake_compute)
+    options = ProcessOptions(progress=False, sfm=processed["options"].sfm, scale_from=processed["options"].scale_from,
+                             metric_depth=processed["options"].metric_depth, models_dir=tmp_path / "models")
+    first = process(processed["truth"] / "images", out, options, log=lambda _: None)
+    assert first.ran == ["priors"] and len(calls) == 1
+    assert calls[0].scene == out and calls[0].models_dir == tmp_path / "models" and calls[0].overwrite is False
+    again = process(processed["truth"] / "images", out, options, log=lambda _: None)
+    assert again.ran == [] and "priors" in again.skipped and len(calls) == 1

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict
+from typing import Callable, Dict, Optional
 
 import numpy as np
 import pycolmap
@@ -42,19 +42,21 @@ class CameraComparison:
                 "centre_pct_max": float(100 * cen.max() / self.scene_size), "scene_size": self.scene_size}
 
 
-def _poses(rec: pycolmap.Reconstruction) -> Dict[str, np.ndarray]:
-    """image stem -> [4, 4] world->camera."""
+def _poses(rec: pycolmap.Reconstruction, stem_map: Callable[[str], str] = lambda stem: stem) -> Dict[str, np.ndarray]:
+    """image stem (through stem_map) -> [4, 4] world->camera."""
     poses = {}
     for image_id in rec.reg_image_ids():
         image = rec.images[image_id]
         pose = np.eye(4)
         pose[:3] = image.cam_from_world().matrix()
-        poses[Path(image.name).stem] = pose
+        poses[stem_map(Path(image.name).stem)] = pose
     return poses
 
 
-def compare_cameras(recovered: pycolmap.Reconstruction, true: pycolmap.Reconstruction) -> CameraComparison:
-    rec_poses, true_poses = _poses(recovered), _poses(true)
+def compare_cameras(recovered: pycolmap.Reconstruction, true: pycolmap.Reconstruction,
+                    stem_map: Optional[Callable[[str], str]] = None) -> CameraComparison:
+    """stem_map: recovered image stem -> true image stem (default: the same stem)."""
+    rec_poses, true_poses = _poses(recovered, stem_map or (lambda stem: stem)), _poses(true)
     stems = sorted(set(rec_poses) & set(true_poses))
     if len(stems) < 3:
         raise ValueError(f"only {len(stems)} images in common; a similarity needs 3")

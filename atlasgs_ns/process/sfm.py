@@ -2,7 +2,8 @@
 mapping (largest model kept), undistortion to PINHOLE.
 
 Matching: "exhaustive" matches every pair; "sequential" matches each image with its `overlap` successors
-in name order (pycolmap's SequentialPairGenerator, quadratic overlap) plus loop candidates. Without a
+in name order and with those 2, 4, 8, ... 2^(overlap-1) images ahead (pycolmap's SequentialPairGenerator,
+linear and quadratic overlap) plus loop candidates. Without a
 vocabulary tree the loop candidates are every `loop_stride`-th image matched with every other one of
 them, so a walk that comes back to its start closes the loop; with `vocab_tree` COLMAP's own
 vocabulary-tree loop detection is used instead.
@@ -115,13 +116,15 @@ def image_pairs(database: Path, matching: str, options: SfmOptions) -> List[Tupl
         if matching == "exhaustive":
             pairs = pycolmap.ExhaustivePairGenerator(pycolmap.ExhaustivePairingOptions(), db).all_pairs()
         else:
-            pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = options.overlap
-            pairing.quadratic_overlap = True
-            if options.vocab_tree is not None:
-                pairing.loop_detection = True
-                pairing.vocab_tree_path = str(options.vocab_tree)
-            pairs = pycolmap.SequentialPairGenerator(pairing, db).all_pairs()
+            pairs = []
+            for quadratic in (False, True):  # pycolmap's quadratic overlap replaces the linear one: use both
+                pairing = pycolmap.SequentialPairingOptions()
+                pairing.overlap = options.overlap
+                pairing.quadratic_overlap = quadratic
+                if options.vocab_tree is not None and quadratic:
+                    pairing.loop_detection = True
+                    pairing.vocab_tree_path = str(options.vocab_tree)
+                pairs += list(pycolmap.SequentialPairGenerator(pairing, db).all_pairs())
             if options.vocab_tree is None:
                 by_name = sorted(names, key=names.get)
                 pairs = list(pairs) + _loop_pairs(by_name, options.loop_stride)
