@@ -26,21 +26,20 @@ from compare_methods import NO_EVAL, train_export_evaluate  # noqa: E402
 
 DEPTH = "--pipeline.model.losses."
 ON = [f"{DEPTH}depth", "0.25"]
-PLAIN_FIT = [f"{DEPTH}depth-robust-fit", "False"]
+ROBUST = [f"{DEPTH}depth-robust-fit", "True"]
 TURNS = [f"{DEPTH}depth-orientation-grad", "True"]  # the rasterizer's own depth: the loss may turn surfels
 VARIANTS = {
     "off": [f"{DEPTH}depth", "0"],
-    # the form every preset had switched off: blended depth, plain fit of the prior to the render, gradient
-    # through the rasterizer's ray-splat depth (orientation included)
-    "blended-plain": [*ON, f"{DEPTH}depth-form", "blended", *PLAIN_FIT, *TURNS],
-    "blended-plain-no-turn": [*ON, f"{DEPTH}depth-form", "blended", *PLAIN_FIT],
-    "blended-turn": [*ON, f"{DEPTH}depth-form", "blended", *TURNS],
-    "blended-paper-fit": [*ON, f"{DEPTH}depth-form", "blended", f"{DEPTH}depth-fit", "render_to_prior", *PLAIN_FIT,
-                          *TURNS],
+    "blended": ON,  # the default: blended depth, plain fit, gradient to centres and opacities only
+    # the form every preset had switched off: the same, with the gradient through the rasterizer's
+    # ray-splat depth (orientation included)
+    "blended-turn": [*ON, *TURNS],
+    "blended-turn-robust": [*ON, *TURNS, *ROBUST],
+    "blended-paper-fit": [*ON, f"{DEPTH}depth-fit", "render_to_prior"],
     "median": [*ON, f"{DEPTH}depth-form", "median"],
-    "surfel-turn": [*ON, f"{DEPTH}depth-form", "surfel", *TURNS],
-    "surfel-plain": [*ON, f"{DEPTH}depth-form", "surfel", *PLAIN_FIT],
-    "surfel": [*ON, f"{DEPTH}depth-form", "surfel"],  # the default
+    "surfel": [*ON, f"{DEPTH}depth-form", "surfel"],
+    "surfel-robust": [*ON, f"{DEPTH}depth-form", "surfel", *ROBUST],
+    "surfel-turn-robust": [*ON, f"{DEPTH}depth-form", "surfel", *TURNS, *ROBUST],
 }
 COLUMNS = ["test_psnr", "anchors", "Acc", "Comp", "CD", "Prec", "Recall", "F1"]
 

@@ -171,3 +171,49 @@ def test_edge_on_surfels_get_the_plane_facing_the_camera():
     r = surfel_inverse_depth_planes(centre, edge_on, torch.eye(4), K)[0, :3]
     pixel = torch.tensor([40.0, 20.0, 1.0])
     assert float(r @ pixel) == pytest.approx(0.5, rel=1e-6)  # 1 / z of the fronto-parallel plane at 2 m
+
+
+def _tilted_surfel_depth_gradients(orientation_grad: bool):
+    """Depth-loss gradients (position, orientation) of one surfel tilted 10 deg against a wall whose exact
+    depth is the prior."""
+    from atlasgs_ns.model.depth_planes import surfel_inverse_depth_planes
+    from atlasgs_ns.render.projection import pixel_grid
+
+    prior, valid = _wall_prior()
+    tilt = math.radians(10)
+    means = torch.tensor([[0.0, 0.0, 2.45]], requires_grad=True)
+    quats = torch.tensor([[math.cos(tilt / 2), math.sin(tilt / 2), 0.0, 0.0]], requires_grad=True)
+    scales = torch.tensor([[3.0, 3.0]])
+    opacities = torch.tensor([0.99])
+    colours = torch.full((1, 3), 0.5)
+    if orientation_grad:  # the rasterizer's own ray-splat depth
+        out = rasterize_surfels(means, quats, scales, opacities, colours, CAMERA, backend="torch")
+        depth = out.depth
+    else:  # what the model feeds the loss: the blended planes, orientation detached
+        planes = surfel_inverse_depth_planes(means, quats, CAMERA.viewmat, CAMERA.K)
+        out = rasterize_surfels(means, quats, scales, opacities, torch.cat([colours, planes], -1), CAMERA,
+                                background=torch.zeros(12), backend="torch")
+        inverse = (out.features[..., 3:6] * pixel_grid(CAMERA.height, CAMERA.width, out.alpha)).sum(-1, keepdim=True)
+        depth = out.alpha / inverse.clamp_min(1e-9)
+        assert torch.allclose(depth, out.depth, rtol=1e-4)  # same depth, other gradient
+    losses.mono_depth_loss(depth, prior, valid, out.alpha > 0.5, form="blended").backward()
+    return means.grad[0], quats.grad
+
+
+def _wall_prior():
+    means, quats, scales, opacities = _scene(0.0)
+    with torch.no_grad():
+        depth = _render(means[1:], quats[1:], scales[1:], opacities[1:]).depth
+    return 2.0 * depth + 0.5, depth > 0
+
+
+def test_the_depth_loss_moves_surfels_instead_of_turning_them():
+    """The mechanism behind the depth prior that hurt the mesh: through the rasterizer's ray-splat depth its
+    gradient goes into the orientation (the depth far from a surfel's centre changes with its tilt much more
+    than with its position). The model's planes keep the same depth and leave orientation to the normals."""
+    dmean_raster, dquat_raster = _tilted_surfel_depth_gradients(orientation_grad=True)
+    assert float(dquat_raster.norm()) > 10.0 * float(dmean_raster.norm())  # today's form turns the surfel
+    dmean, dquat = _tilted_surfel_depth_gradients(orientation_grad=False)
+    # what is left reaches the orientation through the blending weights only (here they cancel)
+    assert dquat is None or float(dquat.norm()) < 1e-6 * float(dquat_raster.norm())
+    assert torch.allclose(dmean, dmean_raster, rtol=1e-3, atol=1e-9)  # the same push on the position

@@ -166,14 +166,19 @@ def test_depth_loss_is_scale_and_shift_invariant(form):
 
 @pytest.mark.parametrize("form", ["surfel", "blended"])
 def test_depth_loss_gradient_pulls_towards_the_prior(form):
-    depth = (1.0 + torch.rand(16, 16, 1)).requires_grad_(True)
+    depth = (1.0 + torch.rand(16, 16, 1, generator=torch.Generator().manual_seed(0))).requires_grad_(True)
     prior = depth.detach().clone()
     prior[:2] += 0.5
     valid = torch.ones(16, 16, 1, dtype=torch.bool)
     losses.mono_depth_loss(depth, prior, valid, valid, form=form, **_one_layer(depth)).backward()
-    # rows whose prior lies farther are pushed back, and the agreeing rows are left (nearly) alone
+    assert depth.grad[:2].mean() < 0  # rows whose prior lies farther are pushed back
+    plain = depth.grad.clone()
+    depth.grad = None
+    losses.mono_depth_loss(depth, prior, valid, valid, form=form, robust_fit=True, **_one_layer(depth)).backward()
+    # with the robust fit the agreeing rows are left (nearly) alone; the plain fit spreads the correction
     assert depth.grad[:2].mean() < 0
     assert depth.grad[2:].abs().mean() < 0.1 * depth.grad[:2].abs().mean()
+    assert depth.grad[2:].abs().mean() < plain[2:].abs().mean()
 
 
 def test_normal_prior_and_consistency_losses():

@@ -41,18 +41,17 @@ class LossWeights:
     depth_start: int = 0
     depth_norm: Literal["l2", "l1"] = "l2"
     """Penalty on the relative residual of the aligned depth prior (l2: squared, l1: absolute)."""
-    depth_form: losses.DepthForm = "surfel"
-    """What the depth prior supervises: "surfel", every surfel's own depth along each ray, weighted by its
-    blending weight (floaters in front of a surface are pulled onto it or faded, the surface is left alone);
-    "blended" or "median", one depth per pixel (kept for comparison: see losses.mono_depth_loss)."""
+    depth_form: losses.DepthForm = "blended"
+    """What the depth prior supervises: "blended", the rendered depth of each pixel (paper eq. 8); "surfel",
+    every surfel's own depth along each ray, weighted by its blending weight; "median", the median depth."""
     depth_fit: losses.DepthFit = "prior_to_render"
     """Direction of the per-image scale/shift fit ("render_to_prior" is the paper's eq. 8; blended/median only)."""
     depth_orientation_grad: bool = False
-    """Let the depth loss turn surfels (the rasterizer's own ray-splat depth). Off: its gradient reaches
-    centres and opacities only (model/depth_planes.py says why)."""
-    depth_robust_fit: bool = True
-    """Cauchy-reweighted scale/shift fit: pixels that disagree with the rest of the image (floaters) do not
-    move the target of every other pixel."""
+    """Let the depth loss turn surfels (gradient through the rasterizer's own ray-splat depth). Off: its
+    gradient reaches centres (along their normals) and opacities only: model/depth_planes.py says why."""
+    depth_robust_fit: bool = False
+    """Cauchy-reweighted scale/shift fit, so that pixels disagreeing with the rest of the image (floaters)
+    do not shift every other pixel's target."""
     normal: float = 0.1
     normal_start: int = 0
     semantic: float = 1.0

@@ -113,24 +113,25 @@ def mono_depth_loss(
     prior_kind: str = "depth",
     min_pixels: int = 16,
     norm: str = "l2",
-    form: DepthForm = "surfel",
+    form: DepthForm = "blended",
     fit: DepthFit = "prior_to_render",
-    robust_fit: bool = True,
+    robust_fit: bool = False,
     alpha: Optional[Float[Tensor, "H W 1"]] = None,
     inverse_depth: Optional[Float[Tensor, "H W 1"]] = None,
     inverse_depth_square: Optional[Float[Tensor, "H W 1"]] = None,
 ) -> Tensor:
     """Scale-and-shift invariant depth loss against an affine-invariant prior (paper eq. 8).
 
-    `depth` is the rendered depth the prior is aligned to (and, for the "blended" and "median" forms, the
-    depth that is penalised). The prior is aligned to the render, so residuals are relative errors in the
-    render's own units whatever the prior's arbitrary scale; for "disparity" priors in inverse depth.
+    The prior is mapped onto the render by the least-squares scale and shift that best explain the rendered
+    `depth` (detached), so residuals are relative errors in the render's own units whatever the prior's
+    arbitrary scale; for "disparity" priors in inverse depth. What it supervises is the rendered depth the
+    caller passes: the model passes a depth whose gradient moves surfels but never turns them
+    (model/depth_planes.py), which is what makes this loss help the mesh instead of hurting it.
     Forms:
+      "blended" (default) / "median": squared (`norm` "l2") or absolute ("l1") relative residual of `depth`.
       "surfel": `surfel_depth_error` (needs alpha, inverse_depth, inverse_depth_square): every surfel on a
-        pixel's ray is held to the prior, weighted by its blending weight. The default.
-      "blended" / "median": squared (`norm` "l2") or absolute ("l1") relative residual of `depth` itself.
-        Kept to measure against: the blend can be matched by semi-transparent layers while the surface
-        the mesh is fused from stays off, and its gradient pushes a correct surface behind a floater.
+        pixel's ray is held to the prior, weighted by its blending weight (a floater is pulled onto the
+        surface or faded, the surface behind it is left alone). Measured worse for the mesh than "blended".
     `fit` "render_to_prior" (blended / median only) aligns the render to the prior as the paper writes it,
     ((w D + q) - D_prior) relative to the prior's mean. `robust_fit` reweights the fit (see
     `fit_scale_shift_robust`) so that a floater's pixels do not shift the target of the whole image.
