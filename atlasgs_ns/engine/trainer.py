@@ -14,6 +14,7 @@ from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
 
 from atlasgs_ns import distributed
+from atlasgs_ns.cpu_threads import apply_cpu_threads
 
 
 @dataclass
@@ -22,9 +23,13 @@ class AtlasGSPipelineConfig(VanillaPipelineConfig):
 
 
 class AtlasGSPipeline(VanillaPipeline):
-    """VanillaPipeline without the DDP wrapper (gradients are averaged by AtlasGSTrainer instead)."""
+    """VanillaPipeline without the DDP wrapper (gradients are averaged by AtlasGSTrainer instead).
+
+    On the CPU it also sets torch's thread count (atlasgs_ns.cpu_threads: `ATLASGS_CPU_THREADS`)."""
 
     def __init__(self, config, device, test_mode="val", world_size: int = 1, local_rank: int = 0, grad_scaler=None):
+        if str(device).startswith("cpu"):
+            apply_cpu_threads()  # training, ns-eval, ns-export and the viewer all build this pipeline
         super().__init__(config, device, test_mode=test_mode, world_size=1, local_rank=local_rank,
                          grad_scaler=grad_scaler)
         self.world_size = world_size
