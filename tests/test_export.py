@@ -38,46 +38,155 @@ def test_ns_export_lists_our_subcommand_and_keeps_nerfstudios():
 
 def test_hook_extends_a_fresh_commands_union_once():
     import importlib
-
-    import atlasgs_ns_export_hook as _export_hook
-
-    exporter = importlib.import_module("nerfstudio.scripts.exporter")
-    assert _export_hook.extend_commands(exporter)  # already extended: stays extended, no duplicate
     import typing
 
+    from atlasgs_ns.export import ns_export_hook
+
+    exporter = importlib.import_module("nerfstudio.scripts.exporter")
+    assert ns_export_hook.extend_commands(exporter)  # already extended: stays extended, no duplicate
     members = typing.get_args(typing.get_args(exporter.Commands)[0])
     names = [typing.get_args(m)[1].name for m in members]
     assert names.count("atlasgs-mesh") == 1 and set(NERFSTUDIO_SUBCOMMANDS) <= set(names)
 
 
-def test_wheel_ships_the_pth_in_its_record(tmp_path):
-    """pip removes exactly what RECORD lists, so uninstall takes the .pth away with the package;
-    nerfstudio's own RECORD does not list it, so reinstalling nerfstudio leaves it in place."""
+def _site_packages() -> list:
+    import site
+
+    return [p for p in site.getsitepackages() if Path(p).is_dir()]
+
+
+def test_entry_points_alone_add_the_subcommand(tmp_path):
+    """What makes `ns-export atlasgs-mesh` work in every install mode: importing the exporter imports our
+    entry points. Checked with -S and site-packages on a bare sys.path, so no .pth file (an old install's
+    hook, an editable finder) takes part: only the package's metadata and code."""
+    code = "\n".join([
+        "import sys, typing",
+        f"sys.path[:0] = [{str(REPO)!r}]",
+        f"sys.path += {_site_packages()!r}",
+        "assert 'atlasgs_ns' not in sys.modules",
+        "from nerfstudio.scripts.exporter import entrypoint",  # what the ns-export console script does
+        "import nerfstudio.scripts.exporter as e",
+        "names = [typing.get_args(m)[1].name for m in typing.get_args(typing.get_args(e.Commands)[0])]",
+        "print(sorted(names)); print(type(e).__name__); print('atlasgs_ns_export_hook' in sys.modules)",
+    ])
+    result = _run([sys.executable, "-S", "-c", code], cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    names, module_type, old_hook = result.stdout.strip().splitlines()[-3:]
+    assert "'atlasgs-mesh'" in names and all(f"'{n}'" in names for n in NERFSTUDIO_SUBCOMMANDS), names
+    assert module_type == "module" and old_hook == "False"  # the temporary module class is gone again
+
+
+FAKE_EXPORTER = """
+import dataclasses, typing
+import tyro
+from atlasgs_ns.export.ns_export_hook import install
+
+STATE = install(__name__)  # as when our entry points are imported from inside the exporter's imports
+
+
+@dataclasses.dataclass
+class A:
+    x: int = 0
+
+
+@dataclasses.dataclass
+class B:
+    y: int = 0
+
+
+Commands = tyro.conf.FlagConversionOff[typing.Union[typing.Annotated[A, tyro.conf.subcommand(name="a")],
+                                                    typing.Annotated[B, tyro.conf.subcommand(name="b")]]]
+
+
+def entrypoint():
+    return Commands
+"""
+
+
+@pytest.fixture
+def fake_package(tmp_path, monkeypatch):
+    import types
+
+    package = tmp_path / "fakens"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    for name in ("mid", "before", "after"):
+        (package / f"{name}.py").write_text(FAKE_EXPORTER.replace("STATE = install(__name__)", "STATE = None")
+                                            if name != "mid" else FAKE_EXPORTER)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    meta_path = list(sys.meta_path)
+    yield types
+    sys.meta_path[:] = meta_path
+    for name in [m for m in sys.modules if m == "fakens" or m.startswith("fakens.")]:
+        del sys.modules[name]
+
+
+def _names(commands) -> list:
+    import typing
+
+    return sorted(typing.get_args(m)[1].name for m in typing.get_args(typing.get_args(commands)[0]))
+
+
+def test_hook_handles_the_exporter_before_during_and_after_its_import(fake_package):
+    import importlib
+
+    from atlasgs_ns.export.ns_export_hook import install
+
+    types = fake_package
+    from fakens.mid import STATE, entrypoint  # install() ran while the module was half-executed
+
+    assert STATE == "after import"
+    assert _names(entrypoint()) == ["a", "atlasgs-mesh", "b"]  # the module's own global, as ns-export reads it
+    assert type(sys.modules["fakens.mid"]) is types.ModuleType
+    assert install("fakens.before") == "on import"
+    assert _names(importlib.import_module("fakens.before").Commands) == ["a", "atlasgs-mesh", "b"]
+    after = importlib.import_module("fakens.after")
+    assert _names(after.Commands) == ["a", "b"]
+    assert install("fakens.after") == "in place" and _names(after.Commands) == ["a", "atlasgs-mesh", "b"]
+    assert install("fakens.after") == "in place" and _names(after.Commands) == ["a", "atlasgs-mesh", "b"]
+
+
+def test_wheel_carries_the_hook_in_the_package_and_no_pth(tmp_path):
+    """The wheel installs nothing outside the package: the entry points bring the hook in."""
     result = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path),
                    str(REPO)])
     assert result.returncode == 0, result.stderr[-2000:]
     wheel = next(tmp_path.glob("atlasgs_ns-*.whl"))
     with zipfile.ZipFile(wheel) as zf:
         names = zf.namelist()
-        record = zf.read(next(n for n in names if n.endswith("RECORD"))).decode()
-        pth = zf.read("atlasgs_ns_export.pth").decode()
-    assert "atlasgs_ns_export.pth" in names and "atlasgs_ns_export.pth," in record
-    assert "atlasgs_ns_export_hook" in pth and "atlasgs_ns_export_hook.py" in names
-    import importlib.metadata as md
-
-    nerfstudio_files = [str(f) for f in (md.distribution("nerfstudio").files or [])]
-    assert not any("atlasgs" in f for f in nerfstudio_files)
+        entry_points = zf.read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
+    assert "atlasgs_ns/export/ns_export_hook.py" in names
+    assert not [n for n in names if n.endswith(".pth") or "/" not in n], names
+    assert "[nerfstudio.method_configs]" in entry_points and "atlasgs_ns.configs.method_configs" in entry_points
 
 
-def test_stale_pth_without_the_package_is_harmless(tmp_path):
-    site = tmp_path / "site"
-    site.mkdir()
-    from atlasgs_ns._pth_line import PTH_LINE, PTH_NAME
+def test_read_run_config_names_the_file(tmp_path):
+    from atlasgs_ns.export.run_config import RunConfigError, read_run_config
 
-    (site / PTH_NAME).write_text(PTH_LINE)
-    code = f"import site, sys; sys.path[:] = [p for p in sys.path if 'site-packages' not in p and '{REPO}' not in p]; site.addsitedir('{site}'); print('ok')"
-    result = _run([sys.executable, "-S", "-c", code], cwd=tmp_path)
-    assert result.returncode == 0 and result.stdout.strip() == "ok" and result.stderr == ""
+    garbage = tmp_path / "config.yml"
+    garbage.write_text("!!python/object:nerfstudio.engine.trainer.TrainerConfig\n  a: [1, 2\n b: }\n")
+    with pytest.raises(RunConfigError, match=r"config\.yml: not a valid run config, YAML error at line \d+"):
+        read_run_config(garbage)
+    garbage.write_text("just: a mapping\n")
+    with pytest.raises(RunConfigError, match=r"config\.yml: not a nerfstudio run config \(it holds a dict\)"):
+        read_run_config(garbage)
+    garbage.write_bytes(b"\xff\xfe\x00binary")
+    with pytest.raises(RunConfigError, match=r"config\.yml: cannot be read as text"):
+        read_run_config(garbage)
+    with pytest.raises(RunConfigError, match="no such config file"):
+        read_run_config(tmp_path / "missing.yml")
+
+
+@pytest.mark.skipif(not NS_EXPORT.exists(), reason="ns-export is not installed next to this interpreter")
+def test_export_of_a_garbage_config_is_one_line_without_traceback(tmp_path):
+    garbage = tmp_path / "config.yml"
+    garbage.write_text("method_name: [unclosed\n  - {\n")
+    result = _run([str(NS_EXPORT), "atlasgs-mesh", "--load-config", str(garbage), "--output-dir", str(tmp_path / "out")])
+    assert result.returncode == 2, (result.stdout[-2000:], result.stderr[-2000:])
+    assert "Traceback" not in result.stderr + result.stdout
+    errors = [line for line in result.stderr.splitlines() if ": error: " in line]
+    assert len(errors) == 1 and str(garbage) in errors[0] and "YAML error at line" in errors[0], result.stderr
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.fixture(scope="module")

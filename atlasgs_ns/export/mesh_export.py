@@ -10,6 +10,7 @@ from typing import Literal, Optional, Tuple
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
+from atlasgs_ns.export.run_config import RunConfigError, read_run_config
 from atlasgs_ns.fusion.fuse import fuse_tsdf
 from atlasgs_ns.fusion.mesh_io import write_mesh
 from atlasgs_ns.fusion.tsdf_torch import robust_depth_box
@@ -56,6 +57,13 @@ class ExportAtlasGSMesh:
     overwrite: bool = False
 
     def main(self) -> None:
+        from atlasgs_ns.data.contract import SceneDataError
+        from atlasgs_ns.user_errors import exit_on_user_error
+
+        with exit_on_user_error("ns-export atlasgs-mesh", (RunConfigError, SceneDataError, FileExistsError)):
+            self.export()
+
+    def export(self) -> None:
         from nerfstudio.utils.eval_utils import eval_setup
         from nerfstudio.utils.rich_utils import CONSOLE
 
@@ -64,8 +72,7 @@ class ExportAtlasGSMesh:
         mesh_path = self.output_dir / "mesh.ply"
         if mesh_path.exists() and not self.overwrite:
             raise FileExistsError(f"{mesh_path}: exists; pass --overwrite to replace it")
-        if not self.load_config.is_file():
-            raise FileNotFoundError(f"{self.load_config}: no such config file")
+        read_run_config(self.load_config)  # a clear error naming the file, before nerfstudio's YAML traceback
         from atlasgs_ns.bench.offline import make_lpips_lazy
 
         make_lpips_lazy()  # splatfacto builds LPIPS (a download) on load; exporting never uses it
