@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -242,3 +244,32 @@ def test_everything_runs_without_open3d(room, monkeypatch):
     m = evaluate_mesh(mesh, gt, cams, n_samples=10_000, backend="auto", device="cpu")
     assert (m["render_backend"], m["nn_backend"]) == ("torch", "scipy")
     assert m["Acc"] < 2.5 and m["F1"] > 97.0, m
+
+
+@pytest.mark.parametrize("version, expected", [("0.19.0", "open3d"), ("0.20.0", "torch"), ("0.20.0+cpu", "torch")])
+def test_auto_backend_passes_over_the_open3d_release_with_a_broken_tsdf(monkeypatch, version, expected):
+    import atlasgs_ns.fusion.fuse as fuse
+
+    monkeypatch.setattr(fuse.torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(fuse, "open3d_available", lambda: True)
+    monkeypatch.setattr(fuse, "open3d_version", lambda: version)
+    assert fuse.choose_fusion_backend("auto") == expected
+    assert fuse.choose_fusion_backend("open3d") == "open3d"  # asked for explicitly: the user's choice
+
+
+def test_package_requirements_exclude_the_broken_open3d_release():
+    """nerfstudio requires open3d unpinned: a plain `pip install .` must not resolve the broken release."""
+    tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
+    from packaging.requirements import Requirement
+
+    from atlasgs_ns.fusion.tsdf_open3d import TSDF_BROKEN_OPEN3D, open3d_version
+
+    project = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]
+    open3d_reqs = [Requirement(r) for r in project["dependencies"] if Requirement(r).name == "open3d"]
+    assert len(open3d_reqs) == 1, project["dependencies"]
+    spec = open3d_reqs[0].specifier
+    assert all(not spec.contains(v) for v in TSDF_BROKEN_OPEN3D)
+    assert spec.contains("0.19.0")
+    installed = open3d_version()
+    if installed:
+        assert spec.contains(installed), installed

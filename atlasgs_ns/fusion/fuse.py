@@ -10,7 +10,7 @@ import torch
 from atlasgs_ns.fusion.frames import DepthFrame
 from atlasgs_ns.fusion.mesh import TriangleMesh
 from atlasgs_ns.fusion.postprocess import CropBox, crop_mesh, parse_crop_box, remove_small_components
-from atlasgs_ns.fusion.tsdf_open3d import fuse_tsdf_open3d, open3d_available
+from atlasgs_ns.fusion.tsdf_open3d import fuse_tsdf_open3d, open3d_available, open3d_tsdf_works, open3d_version
 from atlasgs_ns.fusion.tsdf_torch import fuse_tsdf_torch
 
 logger = logging.getLogger(__name__)
@@ -19,9 +19,15 @@ FusionBackend = Literal["open3d", "torch", "auto"]
 
 
 def choose_fusion_backend(backend: FusionBackend) -> Literal["open3d", "torch"]:
-    """'auto' picks torch when CUDA is available, else open3d if it imports, else torch on the CPU."""
+    """'auto' picks torch when CUDA is available, else open3d if it imports and is not a release with a
+    broken TSDF (open3d 0.20.0), else torch on the CPU."""
     if backend == "auto":
         if torch.cuda.is_available() or not open3d_available():
+            return "torch"
+        version = open3d_version()
+        if not open3d_tsdf_works(version):
+            logger.warning("open3d %s has a broken TSDF volume (empty meshes): fusing with the torch backend",
+                           version)
             return "torch"
         return "open3d"
     if backend == "open3d" and not open3d_available():

@@ -2,8 +2,9 @@
 
 open3d rounds projections to the nearest pixel (pixel centres at integer coordinates), while our
 frames follow the COLMAP/nerfstudio convention (centres at +0.5), so cx and cy are shifted by -0.5.
-open3d 0.20.0's legacy volume returns empty meshes (DESIGN.md section 5); an empty result from
-non-empty input raises instead of passing silently.
+open3d 0.20.0's legacy volume returns empty meshes from valid input (`TSDF_BROKEN_OPEN3D`): the package's
+requirements exclude it, backend 'auto' passes it over, and an empty result from non-empty input raises
+instead of passing silently.
 """
 
 from __future__ import annotations
@@ -17,12 +18,31 @@ from atlasgs_ns.fusion.frames import DepthFrame
 from atlasgs_ns.fusion.mesh import TriangleMesh
 
 
+TSDF_BROKEN_OPEN3D = frozenset({"0.20.0"})
+"""open3d releases whose ScalableTSDFVolume returns empty meshes (pyproject.toml excludes them too)."""
+
+
 def open3d_available() -> bool:
     try:
         import open3d  # noqa: F401
     except Exception:  # ImportError, or OSError for a missing libusb
         return False
     return True
+
+
+def open3d_version() -> str:
+    """Version of the installed open3d ('' when it is not installed), from its metadata (no import)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("open3d")
+    except metadata.PackageNotFoundError:
+        return ""
+
+
+def open3d_tsdf_works(version: str) -> bool:
+    """False for the releases in TSDF_BROKEN_OPEN3D (local suffixes such as '+cpu' are ignored)."""
+    return version.split("+")[0] not in TSDF_BROKEN_OPEN3D
 
 
 def fuse_tsdf_open3d(
@@ -67,7 +87,7 @@ def fuse_tsdf_open3d(
     if n_valid > 1000 and len(faces) == 0:
         raise RuntimeError(
             f"open3d {o3d.__version__} ScalableTSDFVolume returned an empty mesh from {n_valid} valid depth "
-            "pixels; open3d 0.20's legacy TSDF is known to do this (use open3d 0.19.0 or backend='torch')"
+            "pixels; open3d 0.20.0's legacy TSDF is known to do this (use open3d 0.19.0 or backend='torch')"
         )
     colors = np.asarray(o3d_mesh.vertex_colors, dtype=np.float64) if with_color and len(vertices) else None
     return TriangleMesh(vertices, faces, colors).compact()
