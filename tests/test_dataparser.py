@@ -158,3 +158,49 @@ def test_datamanager_moves_every_map_to_device(make_tiny_scene):
         assert key in batch and batch[key].device.type == "cpu"
     _, eval_batch = manager.next_eval_image(0)
     assert eval_batch["semantics"].shape == eval_batch["image"].shape[:2]
+
+
+def _parse_interval(scene: Path, split: str = "train"):
+    config = AtlasGSDataParserConfig(data=scene, eval_mode="interval", eval_interval=2)
+    return config.setup().get_dataparser_outputs(split=split)
+
+
+@pytest.mark.parametrize("folder", ["depth_priors", "normal_priors", "semantics", "images"])
+def test_broken_file_of_a_held_out_view_is_reported_before_training(make_tiny_scene, folder):
+    """img_000 is held out (every 2nd view): training never reads its maps, the up-front check does."""
+    scene = make_tiny_scene(n_images=4)
+    victim = next(p for p in (scene / folder).iterdir() if p.stem == "img_000")
+    data = victim.read_bytes()
+    victim.write_bytes(data[: len(data) // 2])
+    assert 0 not in split_indices(4, "interval", 2)["train"]
+    with pytest.raises(SceneDataError, match="truncated") as info:
+        _parse_interval(scene)
+    assert str(victim) in str(info.value)
+
+
+def test_map_of_the_wrong_layout_is_reported_from_its_header(make_tiny_scene):
+    scene = make_tiny_scene(n_images=4)
+    np.save(scene / "normal_priors/img_002.npy", np.zeros((24, 32), np.float32))  # [H, W], not [H, W, 3]
+    np.save(scene / "depth_priors/img_000.npy", np.ones((24, 32), np.int32))  # integers
+    with pytest.raises(SceneDataError, match=r"img_000\.npy: wrong dtype int32.*and 1 more problem"):
+        _parse_interval(scene)
+    from atlasgs_ns.data import contract
+
+    report = contract.validate_scene(scene, decode=False)
+    assert sorted(Path(p.path).name for p in report.problems) == ["img_000.npy", "img_002.npy"]
+    assert any("wrong shape (24, 32): expected [H, W, 3] normals" in str(p) for p in report.problems)
+    # a folder the run does not load is not checked either
+    config = AtlasGSDataParserConfig(data=scene, eval_mode="all", load_normal_priors=False, load_depth_priors=False)
+    assert config.setup().get_dataparser_outputs(split="train").metadata["mono_normal_filenames"] is None
+
+
+def test_trainer_config_checks_the_scene_before_writing(tmp_path):
+    from atlasgs_ns.configs.method_configs import build_trainer_config
+
+    config = build_trainer_config("atlasgs-small", "indoor")
+    config.pipeline.datamanager.data = tmp_path / "nonexistent"
+    config.output_dir = tmp_path / "outputs"
+    config.set_timestamp()
+    with pytest.raises(SceneDataError, match="nonexistent: scene folder does not exist"):
+        config.save_config()
+    assert not (tmp_path / "outputs").exists()

@@ -18,6 +18,7 @@ pycolmap is imported lazily (only `read_sparse_model` needs it), so the readers 
 from __future__ import annotations
 
 import json
+import os
 import struct
 import warnings
 import zipfile
@@ -447,8 +448,25 @@ def _decode_image(path: Path, flags: int) -> np.ndarray:
     return image
 
 
+def _check_complete_cheap(path: Path) -> None:
+    """`_check_complete` from the first and last bytes; the whole file is read only when they look wrong."""
+    suffix = path.suffix.lower()
+    if suffix not in (".png", ".jpg", ".jpeg"):
+        return
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+            f.seek(max(0, f.seek(0, os.SEEK_END) - 64))
+            tail = f.read()
+    except OSError as err:
+        raise SceneDataError(path, f"cannot read file ({err.strerror or err})") from None
+    signature, marker, window = ((b"\x89PNG\r\n\x1a\n", b"IEND", 16) if suffix == ".png" else (b"\xff\xd8", b"\xff\xd9", 64))
+    if not head.startswith(signature) or marker not in tail[-window:]:
+        _check_complete(path, _read_bytes(path))
+
+
 def image_size(path: Path) -> Tuple[int, int]:
-    """(H, W) of an image or PNG map from its header only (no decoding)."""
+    """(H, W) of an image or PNG map from its header (no decoding); a file cut short is an error."""
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -457,6 +475,7 @@ def image_size(path: Path) -> Tuple[int, int]:
     except (OSError, UnidentifiedImageError, SyntaxError) as err:
         _check_complete(Path(path), _read_bytes(path))  # names truncation when that is the cause
         raise SceneDataError(path, f"cannot be read as an image, corrupt or not an image ({err})") from None
+    _check_complete_cheap(Path(path))
     return int(height), int(width)
 
 
@@ -483,33 +502,46 @@ def _load_array(path: Path) -> np.ndarray:
         raise SceneDataError(path, f"cannot be loaded, truncated or corrupt ({type(err).__name__}: {err})") from None
 
 
-def _read_npy_header_shape(f, path: Path) -> Tuple[int, ...]:
+def _read_npy_header(f, path: Path, available: Optional[int]) -> Tuple[Tuple[int, ...], np.dtype]:
+    """(shape, dtype) of the .npy stream `f` from its header; `available`: the stream's size in bytes, which
+    must hold all the data the header announces (a file cut short is caught without reading it)."""
     version = np.lib.format.read_magic(f)
     readers = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
     if version not in readers:
-        return tuple(_load_array(path).shape)  # rare format 3.0: read it whole
-    shape, _, _ = readers[version](f)
-    return tuple(shape)
+        array = _load_array(path)  # rare format 3.0: read it whole
+        return tuple(array.shape), array.dtype
+    shape, _, dtype = readers[version](f)
+    if available is not None and not dtype.hasobject:
+        needed = f.tell() + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        if available < needed:
+            raise SceneDataError(path, f"truncated or corrupt: its header announces a {tuple(shape)} {dtype} "
+                                 f"array, {needed} bytes in all, but it has {available} bytes")
+    return tuple(shape), dtype
 
 
-def _peek_array_shape(path: Path) -> Tuple[int, ...]:
-    """Shape of a .npy/.npz array from its header only."""
+def _peek_array_header(path: Path) -> Tuple[Tuple[int, ...], np.dtype]:
+    """(shape, dtype) of a .npy/.npz array from its header only; a truncated file is an error."""
     path = Path(path)
     try:
         if path.suffix.lower() == ".npy":
             with open(path, "rb") as f:
-                return _read_npy_header_shape(f, path)
+                return _read_npy_header(f, path, path.stat().st_size)
         with zipfile.ZipFile(path) as archive:
-            names = [n for n in archive.namelist() if n.endswith(".npy")]
-            if len(names) != 1:
-                keys = [n[:-4] for n in names]
+            infos = [i for i in archive.infolist() if i.filename.endswith(".npy")]
+            if len(infos) != 1:
+                keys = [i.filename[:-4] for i in infos]
                 raise SceneDataError(path, f"a .npz map must hold exactly one array, found {len(keys)}: {keys}")
-            with archive.open(names[0]) as f:
-                return _read_npy_header_shape(f, path)
+            with archive.open(infos[0]) as f:
+                return _read_npy_header(f, path, infos[0].file_size)
     except SceneDataError:
         raise
     except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as err:
         raise SceneDataError(path, f"cannot be loaded, truncated or corrupt ({type(err).__name__}: {err})") from None
+
+
+def _peek_array_shape(path: Path) -> Tuple[int, ...]:
+    """Shape of a .npy/.npz array from its header only."""
+    return _peek_array_header(path)[0]
 
 
 def peek_map_hw(path: Path) -> Tuple[int, int]:
@@ -520,6 +552,43 @@ def peek_map_hw(path: Path) -> Tuple[int, int]:
     shape = _peek_array_shape(path)
     if len(shape) < 2:
         raise SceneDataError(path, f"expected an [H, W, ...] array, got shape {shape}")
+    return int(shape[0]), int(shape[1])
+
+
+# What each map folder's files must look like, checked from their headers: array rank and last dimension
+# (None: [H, W]) for npy/npz, PIL modes for PNG.
+_ARRAY_LAYOUT: Dict[str, Tuple[int, Optional[int], str]] = {
+    SEMANTICS_DIR: (3, NUM_CLASSES, f"[H, W, {NUM_CLASSES}] class probabilities"),
+    DEPTH_DIR: (2, None, "[H, W]"),
+    NORMALS_DIR: (3, 3, "[H, W, 3] normals"),
+}
+_PNG_MODES: Dict[str, Tuple[Tuple[str, ...], str]] = {
+    SEMANTICS_DIR: (("L", "P"), "a single-channel 8-bit label PNG"),
+    NORMALS_DIR: (("RGB",), "an 8-bit RGB normal PNG"),
+}
+
+
+def check_map_header(path: Path, folder: str) -> Tuple[int, int]:
+    """Checks a map of `folder` from its header only (format, rank, channels, dtype, not truncated) -> (H, W).
+
+    The same rules as the readers below, without decoding: cheap enough to run on every file before training."""
+    path = Path(path)
+    if path.suffix.lower() == ".png":
+        from PIL import Image
+
+        hw = image_size(path)
+        modes, what = _PNG_MODES[folder]
+        with Image.open(path) as image:
+            mode = image.mode
+        if mode not in modes:
+            raise SceneDataError(path, f"PNG mode {mode}: expected {what}")
+        return hw
+    shape, dtype = _peek_array_header(path)
+    rank, channels, what = _ARRAY_LAYOUT[folder]
+    if len(shape) != rank or (channels is not None and shape[-1] != channels):
+        raise SceneDataError(path, f"wrong shape {shape}: expected {what}")
+    if not np.issubdtype(dtype, np.floating):
+        raise SceneDataError(path, f"wrong dtype {dtype}: expected a float array")
     return int(shape[0]), int(shape[1])
 
 
@@ -757,7 +826,8 @@ def _attempt(problems: List[SceneDataError], fn, *args):
         return None
 
 
-def _scan(scene: Path, problems: List[SceneDataError], notes: List[str]) -> Optional[SceneInventory]:
+def _scan(scene: Path, problems: List[SceneDataError], notes: List[str],
+          skip_folders: Sequence[str] = ()) -> Optional[SceneInventory]:
     scene = Path(scene)
     if not scene.is_dir():
         problems.append(SceneDataError(scene, "scene folder does not exist"))
@@ -777,6 +847,8 @@ def _scan(scene: Path, problems: List[SceneDataError], notes: List[str]) -> Opti
     ignored: List[Path] = []
     for folder_name in OPTIONAL_MAP_DIRS:
         folder = scene / folder_name
+        if folder_name in skip_folders:
+            continue
         if not folder.is_dir():
             missing.append(folder_name)
             notes.append(missing_folder_message(folder))
@@ -798,7 +870,7 @@ def _scan(scene: Path, problems: List[SceneDataError], notes: List[str]) -> Opti
                 folder, f"incomplete: no {'/'.join(MAP_EXTENSIONS[folder_name])} file for {len(absent)} of "
                 f"{len(images)} image(s): {_few(absent)}"))
         for stem in sorted(set(files) & set(sizes)):
-            hw = _attempt(problems, peek_map_hw, files[stem])
+            hw = _attempt(problems, check_map_header, files[stem], folder_name)
             if hw is not None and hw != sizes[stem]:
                 problems.append(SceneDataError(
                     files[stem], f"wrong size: {hw[0]}x{hw[1]} (HxW), its image {images[stem].name} is "
@@ -832,13 +904,14 @@ def scan_scene(scene: Path) -> SceneInventory:
     return inventory
 
 
-def validate_scene(scene: Path) -> ValidationReport:
-    """Everything `scan_scene` checks, plus the sparse model and a full read of every image and map.
-    Collects every problem instead of stopping at the first; emits no warnings (they are in the report)."""
+def validate_scene(scene: Path, decode: bool = True, skip_folders: Sequence[str] = ()) -> ValidationReport:
+    """Everything `scan_scene` checks, plus the sparse model and (`decode`) a full read of every image and map.
+    Collects every problem instead of stopping at the first; emits no warnings (they are in the report).
+    `skip_folders`: optional map folders not to look at (their loss is switched off)."""
     scene = Path(scene)
     problems: List[SceneDataError] = []
     notes: List[str] = []
-    inventory = _scan(scene, problems, notes)
+    inventory = _scan(scene, problems, notes, skip_folders)
     report = ValidationReport(scene=scene, inventory=inventory, problems=problems, warnings=notes)
     if inventory is None:
         return report
@@ -852,6 +925,8 @@ def validate_scene(scene: Path) -> ValidationReport:
             if unregistered:
                 notes.append(f"{scene / IMAGES_DIR}: {len(unregistered)} image(s) are not in the sparse model and "
                              f"will be ignored: {_few(unregistered)}")
+    if not decode:
+        return report
     flagged = {p.path for p in problems if p.path is not None}
     for stem, path in inventory.images.items():
         if path not in flagged:
@@ -863,3 +938,10 @@ def validate_scene(scene: Path) -> ValidationReport:
                 continue
             _attempt(problems, reader, path, inventory.image_sizes[stem])
     return report
+
+
+def check_scene_files(scene: Path, skip_folders: Sequence[str] = ()) -> None:
+    """The checks that need no decoding, on every file of the scene (all views, held-out ones included):
+    folder layout, the whole sparse model, image and map headers (size, rank, channels, dtype, truncation).
+    Raises SceneDataError with the first problem and how many more; training runs it before anything else."""
+    validate_scene(scene, decode=False, skip_folders=skip_folders).raise_if_problems()

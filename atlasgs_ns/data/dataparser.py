@@ -55,6 +55,13 @@ class AtlasGSDataParserConfig(DataParserConfig):
     """Skip an image whose aligned prior misses its own SfM depths by more than this (median, relative)."""
 
 
+def skip_folders(config: AtlasGSDataParserConfig) -> List[str]:
+    """The optional map folders that `config` does not load (so they are not checked either)."""
+    wanted = {"semantics": config.load_semantics, "mono_depth": config.load_depth_priors,
+              "mono_normal": config.load_normal_priors}
+    return [MAP_FOLDERS[key] for key, load in wanted.items() if not load]
+
+
 def _stem(name: str) -> str:
     return Path(name).stem
 
@@ -78,6 +85,9 @@ class AtlasGSDataParser(DataParser):
         scene = Path(self.config.data)
         if not scene.is_dir():
             raise contract.SceneDataError(f"{scene}: scene folder does not exist")
+        if not getattr(self, "_scene_checked", False):  # once for all splits: held-out views' files too
+            contract.check_scene_files(scene, skip_folders(self.config))
+            self._scene_checked = True
         meta = contract.read_scene_json(scene)
         sparse_dir = contract.find_sparse_dir(scene)
         model = read_colmap_model(sparse_dir)
@@ -187,15 +197,11 @@ class AtlasGSDataParser(DataParser):
         return {"prior_seed_xyz": xyz_normalised, "prior_seed_rgb": torch.from_numpy(rgb)}
 
     def _find_map_files(self, scene: Path, stems: List[str]) -> Dict[str, Optional[List[Path]]]:
-        wanted = {
-            "semantics": self.config.load_semantics,
-            "mono_depth": self.config.load_depth_priors,
-            "mono_normal": self.config.load_normal_priors,
-        }
+        skipped = skip_folders(self.config)
         found: Dict[str, Optional[List[Path]]] = {}
         for key, folder_name in MAP_FOLDERS.items():
             folder = scene / folder_name
-            if not wanted[key]:
+            if folder_name in skipped:
                 found[f"{key}_filenames"] = None
                 continue
             if not folder.is_dir():

@@ -8,13 +8,19 @@ In one process both classes behave exactly like nerfstudio's.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Type
+from pathlib import Path
+from typing import Literal, Set, Type
 
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
 
 from atlasgs_ns import distributed
 from atlasgs_ns.cpu_threads import apply_cpu_threads
+from atlasgs_ns.data import contract
+from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig, skip_folders
+from atlasgs_ns.user_errors import exit_on_user_error
+
+_CHECKED_CONFIGS: Set[int] = set()  # id() of configs whose scene print_to_terminal already checked
 
 
 @dataclass
@@ -37,7 +43,31 @@ class AtlasGSPipeline(VanillaPipeline):
 
 @dataclass
 class AtlasGSTrainerConfig(TrainerConfig):
+    """nerfstudio's TrainerConfig that checks the scene before ns-train prints or writes anything."""
+
     _target: Type = field(default_factory=lambda: AtlasGSTrainer)
+
+    def check_scene(self) -> None:
+        """Raises SceneDataError for a scene the atlasgs-data parser would reject (every file's header, the
+        held-out views' too), so ns-train fails before its config dump and before creating the run folder."""
+        datamanager = self.pipeline.datamanager
+        dataparser = datamanager.dataparser
+        if not isinstance(dataparser, AtlasGSDataParserConfig):
+            return
+        scene = datamanager.data if datamanager.data is not None else dataparser.data
+        contract.check_scene_files(Path(scene), skip_folders(dataparser))
+
+    def print_to_terminal(self) -> None:
+        # ns-train calls this first (then save_config): the place to turn a bad scene into one message
+        with exit_on_user_error("ns-train", (contract.SceneDataError,)):
+            self.check_scene()
+        _CHECKED_CONFIGS.add(id(self))
+        super().print_to_terminal()
+
+    def save_config(self) -> None:
+        if id(self) not in _CHECKED_CONFIGS:
+            self.check_scene()
+        super().save_config()
 
 
 class AtlasGSTrainer(Trainer):
