@@ -29,7 +29,7 @@ def test_valid_scene_summary(tiny_scene, capsys):
     assert "depth_priors/    4 file(s) (npy), kind: depth" in out
     assert "normal_priors/   4 file(s) (npy)" in out
     expected = ", ".join(f"{name} {n}" for name, n in counts.items())
-    assert f"SfM points per class (majority over track observations): {expected}" in out
+    assert f"SfM points per class (majority of the semantics/ labels over each point's track observations): {expected}" in out
     assert "Losses off: none" in out and out.rstrip().endswith("OK: the scene follows the contract")
 
 
@@ -80,3 +80,26 @@ def test_python_dash_m_subprocess(tiny_scene):
     assert proc.returncode == 1, proc.stderr
     assert f"error: {points_file}: truncated or corrupt COLMAP binary" in proc.stderr
     assert "sparse/0 (bin): invalid (see the errors)" in proc.stdout
+
+
+NS_TRAIN = Path(sys.executable).parent / "ns-train"
+
+
+@pytest.mark.skipif(not NS_TRAIN.exists(), reason="ns-train is not installed next to this interpreter")
+def test_ns_train_on_a_bad_scene_says_one_line_and_writes_nothing(tmp_path, make_tiny_scene):
+    no_model = make_tiny_scene()
+    import shutil
+
+    shutil.rmtree(no_model / "sparse")
+    cases = {tmp_path / "nonexistent": "scene folder does not exist", no_model: "no COLMAP sparse model"}
+    for scene, problem in cases.items():
+        out = tmp_path / "outputs"
+        result = subprocess.run([str(NS_TRAIN), "atlasgs-small", "--data", str(scene), "--output-dir", str(out),
+                                 "--vis", "tensorboard"], capture_output=True, text=True, timeout=600, cwd=tmp_path,
+                                env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
+        assert result.returncode == 2, (result.stdout[-2000:], result.stderr[-2000:])
+        assert "Traceback" not in result.stdout + result.stderr
+        errors = [line for line in result.stderr.splitlines() if line.startswith("ns-train: error: ")]
+        assert len(errors) == 1 and str(scene) in errors[0] and problem in errors[0], result.stderr
+        assert "Config" not in result.stdout  # failed before nerfstudio's config dump
+        assert not out.exists() and not (tmp_path / "outputs").exists()

@@ -87,7 +87,9 @@ def track_vote_lines(report: contract.ValidationReport) -> List[str]:
     files = inv.maps[contract.SEMANTICS_DIR]
     votes = vote_point_labels(rec, lambda stem: contract.read_semantics(files[stem], inv.image_sizes[stem])[0])
     counts = votes.class_counts()
-    return ["SfM points per class (majority over track observations): "
+    # What training uses: the pseudo-labels of semantics/ voted over each point's track. This differs from
+    # the ground-truth class that atlasgs-make-scene reports, by the labels' errors and ties (unlabelled).
+    return ["SfM points per class (majority of the semantics/ labels over each point's track observations): "
             + ", ".join(f"{name} {n}" for name, n in counts.items())]
 
 

@@ -18,6 +18,7 @@ from typing import Literal, Optional, Sequence
 import numpy as np
 
 from atlasgs_ns.eval.depth_render import PinholeCamera
+from atlasgs_ns.file_modes import use_umask
 from atlasgs_ns.fusion.mesh import TriangleMesh
 from atlasgs_ns.fusion.mesh_io import MeshFileError, read_mesh
 
@@ -87,6 +88,7 @@ def write_json_atomic(path: Path, data: dict, overwrite: bool = False) -> None:
         with os.fdopen(fd, "w") as f:
             json.dump(data, f, indent=2)
             f.write("\n")
+        use_umask(Path(tmp))
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -14,6 +14,7 @@ from typing import Union
 
 import numpy as np
 
+from atlasgs_ns.file_modes import use_umask
 from atlasgs_ns.fusion.mesh import TriangleMesh
 
 PathLike = Union[str, Path]
@@ -234,6 +235,7 @@ def write_mesh(path: PathLike, mesh: TriangleMesh, overwrite: bool = False) -> P
             f.write(("\n".join(header) + "\n").encode("ascii"))
             f.write(verts.tobytes())
             f.write(faces.tobytes())
+        use_umask(Path(tmp))
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

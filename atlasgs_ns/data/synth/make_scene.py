@@ -16,6 +16,8 @@ import numpy as np
 import pycolmap
 import tyro
 
+from atlasgs_ns.file_modes import use_umask
+
 from .cameras import indoor_trajectory, intrinsics, urban_trajectory
 from .layout import CEILING, FLOOR, OTHER, WALL, SceneGeometry, make_room, make_urban_block
 from .presets import get_preset
@@ -65,7 +67,8 @@ class SceneSummary:
             f"scene {self.out_dir} ({self.kind}, preset {self.preset}, seed {self.seed})",
             f"  views {self.num_views} at {self.width}x{self.height}, GT mesh {self.num_faces} faces, "
             f"size {self.size_bytes / 1e6:.1f} MB",
-            f"  SfM: {self.num_points3D} points from {self.num_keypoints} keypoints; per class: {per_class}",
+            f"  SfM: {self.num_points3D} points from {self.num_keypoints} keypoints; per ground-truth class "
+            f"(label of the GT face nearest to each point): {per_class}",
             f"  time {self.seconds:.1f} s (" + ", ".join(f"{k} {v:.1f} s" for k, v in self.timings.items()) + ")",
         ]
         if self.compact_dir is not None:
@@ -133,6 +136,7 @@ def make_scene(
         _check_target(compact_copy, overwrite)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp-"))
+    use_umask(tmp, directory=True)
     tmp_compact = None
     try:
         layout_rng = _stream(seed, _LAYOUT)
@@ -199,6 +203,7 @@ def make_scene(
         if compact_copy is not None:
             compact_copy.parent.mkdir(parents=True, exist_ok=True)
             tmp_compact = Path(tempfile.mkdtemp(dir=compact_copy.parent, prefix=f".{compact_copy.name}.tmp-"))
+            use_umask(tmp_compact, directory=True)
             write_compact_copy(tmp, tmp_compact)
         seconds = time.perf_counter() - t_start
         size = dir_size(tmp)
