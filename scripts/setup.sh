@@ -18,9 +18,8 @@ if [ ! -x .venv/bin/python ]; then
   echo "[setup] creating .venv with $($PYTHON --version)"
   "$PYTHON" -m venv .venv
 fi
-rm -rf build  # setuptools reuses build/lib: a stale file there would end up in the installed package
-echo "[setup] installing atlasgs_ns and pinned dependencies (torch comes from the local wheel store)"
-.venv/bin/python -m pip install -q --disable-pip-version-check -c requirements/lock.txt ".[test]" 2>&1 \
+echo "[setup] installing atlasgs_ns (editable: edits to this checkout take effect at once) and pinned dependencies"
+.venv/bin/python -m pip install -q --disable-pip-version-check -c requirements/lock.txt -e ".[test]" 2>&1 \
   | grep -v "^WARNING: Location" || true
 .venv/bin/python -c "import atlasgs_ns, nerfstudio, gsplat, open3d, pycolmap" \
   && echo "[setup] ok: $(.venv/bin/python -c 'import torch, nerfstudio; print("torch", torch.__version__, "nerfstudio", nerfstudio.__version__ if hasattr(nerfstudio, "__version__") else "1.1.5")')"
