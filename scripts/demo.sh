@@ -13,7 +13,7 @@ OMP_NUM_THREADS=$(python -m atlasgs_ns.cpu_threads)  # torch, open3d and the BLA
 export OMP_NUM_THREADS
 # Only the deprecation notices that nerfstudio 1.1.5 and torch print on every start are hidden; every
 # other warning (the plugin's own: a missing prior folder, LPIPS unavailable, ...) is shown.
-export PYTHONWARNINGS="ignore::FutureWarning:torch.jit._script,ignore::FutureWarning:nerfstudio.field_components.activations,ignore::UserWarning:torch.utils.cpp_extension"
+export PYTHONWARNINGS="ignore::FutureWarning:torch.jit._script,ignore::FutureWarning:nerfstudio.field_components.activations,ignore::FutureWarning:nerfstudio.engine.trainer,ignore::UserWarning:nerfstudio.utils.writer"
 demo=${DEMO_DIR:-outputs/demo}
 steps=${DEMO_STEPS:-600}
 logs="$demo/logs"
@@ -22,13 +22,13 @@ mkdir -p "$logs"
 : >"$logs/timings.tsv"
 
 # stage NAME NOTE SHOW CMD...: runs CMD with its whole output in logs/NAME.log, shows the lines matching the
-# regex SHOW (and every warning or error), records the seconds in logs/timings.tsv; on failure, the log's tail.
+# regex SHOW (and every warning or error message), records the seconds in logs/timings.tsv; on failure, the log's tail.
 stage() {
   local name=$1 note=$2 show=$3 start=$SECONDS status
   shift 3
   echo "[demo] $name: $* (log: $logs/$name.log)"
   set +e
-  "$@" 2>&1 | tee "$logs/$name.log" | grep --line-buffered -E "$show|[Ww]arning|[Ee]rror"
+  "$@" 2>&1 | tee "$logs/$name.log" | grep --line-buffered -E "$show|[A-Za-z]*(Warning|Error): |^(warning|error): |: error: "
   status=${PIPESTATUS[0]}
   set -e
   if [ "$status" != 0 ]; then
@@ -50,14 +50,22 @@ stage check "" "SfM points|^OK" atlasgs-check-data "$demo/scene"
 if [ -f "$run/demo_trained" ]; then
   reused train "$run"
 else
-  resume=() note=""
-  last=$(ls "$run/nerfstudio_models" 2>/dev/null | grep -E '^step-[0-9]+\.ckpt$' | sort | tail -n 1 || true)
+  resume=() note="" last=""
+  # the newest complete checkpoint (a checkpoint is a zip file: one cut short by a kill has no directory)
+  for ckpt in $(ls "$run/nerfstudio_models" 2>/dev/null | grep -E '^step-[0-9]+\.ckpt$' | sort -r); do
+    if python -c 'import sys, zipfile; zipfile.ZipFile(sys.argv[1]).close()' "$run/nerfstudio_models/$ckpt" 2>/dev/null; then
+      last=$ckpt
+      break
+    fi
+    echo "[demo] train: $ckpt was cut short while being saved; moved to $run/$ckpt.incomplete"
+    mv "$run/nerfstudio_models/$ckpt" "$run/$ckpt.incomplete"
+  done
   if [ -n "$last" ]; then
     resume=(--load-dir "$run/nerfstudio_models")
     note="resumed from $last"
     echo "[demo] train: resuming the interrupted run from $run/nerfstudio_models/$last"
   fi
-  stage train "$note" "^[0-9]+ \([0-9.]+%\)|^Step|Loading latest|checkpoint" \
+  stage train "$note" "^[0-9]+ \([0-9.]+%\)|^Step|Done loading" \
     ns-train atlasgs-small --data "$demo/scene" --output-dir "$demo/runs" --timestamp demo --vis tensorboard \
     --max-num-iterations "$steps" --steps-per-save 100 \
     --logging.steps-per-log 50 --logging.local-writer.max-log-size 0 "${resume[@]}"

@@ -40,8 +40,11 @@ def _demo(root: Path, env: dict) -> subprocess.CompletedProcess:
     return subprocess.run(["bash", "scripts/demo.sh"], cwd=root, env=env, capture_output=True, text=True, timeout=300)
 
 
-def test_killed_demo_resumes_from_its_checkpoint_and_prints_the_summary(demo_repo):
+@pytest.mark.parametrize("cut_short", [False, True], ids=["killed", "killed-while-saving"])
+def test_killed_demo_resumes_from_its_checkpoint_and_prints_the_summary(demo_repo, cut_short):
     root, env, calls = demo_repo
+    if cut_short:  # the kill also left a newer, incomplete checkpoint: resume from the last complete one
+        env = {**env, "FAKE_CUT_CKPT": "1"}
     first = _demo(root, env)
     assert first.returncode == 137, (first.stdout, first.stderr)  # training was killed half-way
     assert "[demo] train failed" in first.stderr and "300 (50.00%)" in first.stdout
@@ -54,6 +57,8 @@ def test_killed_demo_resumes_from_its_checkpoint_and_prints_the_summary(demo_rep
     assert len(trains) == 2 and "--load-dir" not in trains[0]
     assert f"--load-dir outputs/demo/runs/scene/atlasgs-small/demo/nerfstudio_models" in trains[1]
     assert (run / "nerfstudio_models/step-000000300.ckpt").is_file()  # the checkpoint survived the re-run
+    assert (run / "step-000000400.ckpt.incomplete").is_file() == cut_short
+    assert not (run / "nerfstudio_models/step-000000400.ckpt").exists()
     assert sum(line.startswith("atlasgs-make-scene") for line in calls.read_text().splitlines()) == 1  # reused
     out = second.stdout
     assert "resuming the interrupted run" in out
