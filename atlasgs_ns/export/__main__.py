@@ -1,5 +1,5 @@
-"""`python -m atlasgs_ns.export ...`: the same exporter as `ns-export atlasgs-mesh`, without the ns-export hook
-(for environments where .pth files are not processed, e.g. packages installed with `pip --target`)."""
+"""`python -m atlasgs_ns.export ...`: the same exporter as `ns-export atlasgs-mesh`, without going through
+nerfstudio's `ns-export` (for environments where the package's entry points are not visible to nerfstudio)."""
 
 import tyro
 
