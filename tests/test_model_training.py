@@ -131,3 +131,19 @@ def test_checkpoint_resumes_same_parameters_and_step(trained, tmp_path):
     assert resumed_model.num_anchors > 0
     optimizer = resumed.optimizers.optimizers["offsets"]
     assert optimizer.param_groups[0]["params"][0] is resumed_model.anchor_params["offsets"]
+    # it trained up to step STEPS + 20, not 20 + STEPS more (nerfstudio's own count after a resume)
+    assert resumed.step == STEPS + 19
+    assert max(int(p.stem.split("-")[1]) for p in resumed.checkpoint_dir.glob("step-*.ckpt")) == STEPS + 19
+
+
+def test_resume_of_a_finished_run_trains_nothing_and_keeps_its_checkpoint(trained, tmp_path):
+    ckpt_dir = trained["trainer"].checkpoint_dir
+    before = sorted(p.name for p in ckpt_dir.glob("step-*.ckpt"))
+    config = _config(trained["scene"], tmp_path / "again", steps=STEPS, load_dir=ckpt_dir)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        again = config.setup(local_rank=0, world_size=1)
+        again.setup()
+        again.train()
+    assert again._start_step == STEPS and not list(again.checkpoint_dir.glob("step-*.ckpt"))
+    assert sorted(p.name for p in ckpt_dir.glob("step-*.ckpt")) == before

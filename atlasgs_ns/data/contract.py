@@ -563,7 +563,7 @@ _ARRAY_LAYOUT: Dict[str, Tuple[int, Optional[int], str]] = {
     NORMALS_DIR: (3, 3, "[H, W, 3] normals"),
 }
 _PNG_MODES: Dict[str, Tuple[Tuple[str, ...], str]] = {
-    SEMANTICS_DIR: (("L", "P"), "a single-channel 8-bit label PNG"),
+    SEMANTICS_DIR: (("L", "P", "1"), "a single-channel 8-bit label PNG"),
     NORMALS_DIR: (("RGB",), "an 8-bit RGB normal PNG"),
 }
 

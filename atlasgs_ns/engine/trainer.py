@@ -13,6 +13,7 @@ from typing import Literal, Set, Type
 
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
+from nerfstudio.utils.rich_utils import CONSOLE
 
 from atlasgs_ns import distributed
 from atlasgs_ns.cpu_threads import apply_cpu_threads
@@ -71,6 +72,23 @@ class AtlasGSTrainerConfig(TrainerConfig):
 
 
 class AtlasGSTrainer(Trainer):
+    def train(self) -> None:
+        """Trains up to step `max_num_iterations`, also after resuming from a checkpoint.
+
+        nerfstudio 1.1.5 trains `max_num_iterations` steps *more* from a loaded checkpoint (step 301 of a
+        600-step schedule would run to 900), and with nothing left to train it saves its final checkpoint as
+        step 0, deleting the real one."""
+        total = self.config.max_num_iterations
+        remaining = total - self._start_step
+        if remaining <= 0:
+            CONSOLE.print(f"Already trained to step {self._start_step - 1} of {total}: nothing left to train")
+            return
+        self.config.max_num_iterations = remaining
+        try:
+            super().train()
+        finally:
+            self.config.max_num_iterations = total
+
     def setup(self, test_mode: Literal["test", "val", "inference"] = "val") -> None:
         super().setup(test_mode=test_mode)
         if distributed.world_size() == 1:
