@@ -146,6 +146,18 @@ def test_hook_handles_the_exporter_before_during_and_after_its_import(fake_packa
     assert install("fakens.after") == "in place" and _names(after.Commands) == ["a", "atlasgs-mesh", "b"]
 
 
+def test_two_finders_that_ask_each_other_do_not_recurse(fake_package):
+    """An older install's hook (also a finder asking every other finder) beside ours: one import, no recursion."""
+    import importlib
+
+    from atlasgs_ns.export.ns_export_hook import _ExporterFinder
+
+    install_order = [_ExporterFinder("fakens.before"), _ExporterFinder("fakens.before")]
+    sys.meta_path[:0] = install_order
+    module = importlib.import_module("fakens.before")
+    assert _names(module.Commands) == ["a", "atlasgs-mesh", "b"]
+
+
 def test_wheel_carries_the_hook_in_the_package_and_no_pth(tmp_path):
     """The wheel installs nothing outside the package: the entry points bring the hook in."""
     result = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path),

@@ -84,18 +84,25 @@ class _PatchingLoader(importlib.abc.Loader):
 class _ExporterFinder(importlib.abc.MetaPathFinder):
     def __init__(self, target: str):
         self.target = target
+        self.searching = False
 
     def find_spec(self, fullname, path, target=None) -> Optional[importlib.machinery.ModuleSpec]:
-        if fullname != self.target:
+        # `searching`: another finder that also asks every finder (e.g. an older install's hook) must not
+        # send the search back here forever
+        if fullname != self.target or self.searching:
             return None
-        for finder in sys.meta_path:
-            if finder is self or not hasattr(finder, "find_spec"):
-                continue
-            spec = finder.find_spec(fullname, path, target)
-            if spec is not None and spec.loader is not None:
-                spec.loader = _PatchingLoader(spec.loader)
-                return spec
-        return None
+        self.searching = True
+        try:
+            for finder in sys.meta_path:
+                if finder is self or not hasattr(finder, "find_spec"):
+                    continue
+                spec = finder.find_spec(fullname, path, target)
+                if spec is not None and spec.loader is not None:
+                    spec.loader = _PatchingLoader(spec.loader)
+                    return spec
+            return None
+        finally:
+            self.searching = False
 
 
 def install(target: str = TARGET) -> str:
