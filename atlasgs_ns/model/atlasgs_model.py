@@ -228,10 +228,14 @@ class AtlasGSModel(Model):
             need_depth_moments=depth_form == "surfel" and not planes, compiled=compiled, **self._backend_options(),
         )
         rgb, inverse_depth, inverse_depth_square = out.features[..., :3], out.inverse_depth, out.inverse_depth_square
+        prior_depth = out.depth_median if depth_form == "median" else out.depth  # what the depth loss penalises
         if planes:
             pixels = pixel_grid(rgb.shape[0], rgb.shape[1], rgb)
             inverse_depth = (out.features[..., 3:6] * pixels).sum(-1, keepdim=True)
             inverse_depth_square = contract_inverse_depth_square(out.features[..., 6:], pixels)
+            has = inverse_depth > 1e-12  # out.depth's value, with the gradient of the planes
+            prior_depth = torch.where(has, out.alpha / torch.where(has, inverse_depth, torch.ones_like(inverse_depth)),
+                                      torch.zeros_like(inverse_depth))
         alpha = out.alpha
         semantics = out.detached_features
         if self.training:
@@ -245,6 +249,7 @@ class AtlasGSModel(Model):
             "rgb": rgb.clamp(0.0, 1.0),
             "depth": out.depth,
             "depth_median": out.depth_median,
+            "prior_depth": prior_depth,
             "inverse_depth": inverse_depth,
             "inverse_depth_square": inverse_depth_square,
             "accumulation": alpha,
@@ -333,14 +338,8 @@ class AtlasGSModel(Model):
         loss = {"rgb_loss": self.loss_fns.photometric_loss(outputs["rgb"], gt, self.ssim, w.ssim_lambda)}
         render_valid = outputs["accumulation"].detach() > 0.5
         if "mono_depth" in batch and w.depth > 0 and self.step >= w.depth_start:
-            penalised = outputs["depth_median"] if w.depth_form == "median" else outputs["depth"]
-            if w.depth_form == "blended" and not w.depth_orientation_grad:  # same value, gradient of the planes
-                inv = outputs["inverse_depth"]
-                has = inv > 1e-12
-                penalised = torch.where(has, outputs["accumulation"] / torch.where(has, inv, torch.ones_like(inv)),
-                                        torch.zeros_like(inv))
             loss["depth_loss"] = w.depth * self.loss_fns.mono_depth_loss(
-                penalised, batch["mono_depth"], batch["mono_depth_valid"], render_valid, self.depth_prior_kind,
+                outputs["prior_depth"], batch["mono_depth"], batch["mono_depth_valid"], render_valid, self.depth_prior_kind,
                 norm=w.depth_norm, form=w.depth_form, fit=w.depth_fit, robust_fit=w.depth_robust_fit, alpha=outputs["accumulation"],
                 inverse_depth=outputs["inverse_depth"], inverse_depth_square=outputs["inverse_depth_square"],
             )

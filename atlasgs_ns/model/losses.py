@@ -126,7 +126,7 @@ def mono_depth_loss(
     `depth` (detached), so residuals are relative errors in the render's own units whatever the prior's
     arbitrary scale; for "disparity" priors in inverse depth. What it supervises is the rendered depth the
     caller passes: the model passes a depth whose gradient moves surfels but never turns them
-    (model/depth_planes.py), which is what makes this loss help the mesh instead of hurting it.
+    (model/depth_planes.py); through the rasterizer's own depth the loss turned surfels and hurt the mesh.
     Forms:
       "blended" (default) / "median": squared (`norm` "l2") or absolute ("l1") relative residual of `depth`.
       "surfel": `surfel_depth_error` (needs alpha, inverse_depth, inverse_depth_square): every surfel on a
