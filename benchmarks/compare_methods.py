@@ -18,55 +18,43 @@ import sys
 import time
 from pathlib import Path
 
-# method name -> ns-train arguments (ablations are presets plus flags)
-SEEDED = ["--pipeline.datamanager.dataparser.depth-seed-stride", "16", "--pipeline.model.max-initial-scale-voxels", "5"]
+# benchmark name -> (ns-train method, variant of atlasgs_ns/presets/variants.json or None): the same named
+# configurations `ns-train METHOD --variant NAME` trains. The schedule follows --max-num-iterations.
 METHODS = {
-    "atlasgs": ["atlasgs"],  # the paper's SfM-only anchor grid
-    "atlasgs-no-2d": ["atlasgs", "--pipeline.model.structure.use-2d", "False"],
-    "atlasgs-no-structure": ["atlasgs", "--pipeline.model.structure.enabled", "False"],
-    "atlasgs-no-priors": ["atlasgs", "--pipeline.model.losses.depth", "0", "--pipeline.model.losses.normal", "0"],
-    "atlasgs-no-scale-cap": ["atlasgs", "--pipeline.model.max-initial-scale-voxels", "0"],
-    "atlasgs-paper-depth": ["atlasgs", "--pipeline.model.losses.depth", "0.25"],
-    # anchors also seeded from the depth priors (the third session's preset): 5 cm and 10 cm seed cells
-    "atlasgs-seeded": ["atlasgs", *SEEDED],
-    "atlasgs-seeded-no-2d": ["atlasgs", *SEEDED, "--pipeline.model.structure.use-2d", "False"],
-    "atlasgs-seeded-no-structure": ["atlasgs", *SEEDED, "--pipeline.model.structure.enabled", "False"],
-    "atlasgs-seeded-10cm": ["atlasgs", *SEEDED, "--pipeline.datamanager.dataparser.depth-seed-cell-m", "0.1"],
-    "atlasgs-voxel-growth-scale": ["atlasgs", "--pipeline.model.growth.level-scaling", "False"],
-    "atlasgs-compiled": ["atlasgs", "--pipeline.model.compile-surfel-math", "True"],  # issue 7's A/B
-    "splatfacto": ["splatfacto"],
+    "atlasgs": ("atlasgs", None),  # the paper's SfM-only anchor grid
+    "atlasgs-no-2d": ("atlasgs", "no-2d"),
+    "atlasgs-no-structure": ("atlasgs", "no-structure"),
+    "atlasgs-no-priors": ("atlasgs", "no-priors"),
+    "atlasgs-no-scale-cap": ("atlasgs", "no-scale-cap"),
+    "atlasgs-no-depth": ("atlasgs", "no-depth"),  # the depth prior's A/B (normal prior kept)
+    "atlasgs-seeded": ("atlasgs", "seeded"),
+    "atlasgs-seeded-no-2d": ("atlasgs", "seeded-no-2d"),
+    "atlasgs-seeded-no-structure": ("atlasgs", "seeded-no-structure"),
+    "atlasgs-seeded-10cm": ("atlasgs", "seeded-10cm"),
+    "atlasgs-voxel-growth-scale": ("atlasgs", "voxel-growth-scale"),
+    "atlasgs-compiled": ("atlasgs", "compiled"),  # = the atlasgs preset, which compiles; A/B: atlasgs-eager
+    "atlasgs-eager": ("atlasgs", "eager"),
+    "splatfacto": ("splatfacto", None),
 }
-PAPER_STEPS = 40000
-# atlasgs start/stop steps of the paper's 40k schedule, scaled when a shorter schedule is benchmarked
-SCHEDULE = {
-    "--pipeline.model.growth.start-step": 1500, "--pipeline.model.growth.stop-step": 20000,
-    "--pipeline.model.losses.distortion-start": 3000, "--pipeline.model.losses.normal-consistency-start": 7000,
-    "--pipeline.model.structure.start-3d": 7000, "--pipeline.model.structure.start-2d": 20000,
-    "--pipeline.model.structure.reinit-every": 2000,
-}
-
-
-def scaled_schedule(steps: int) -> list:
-    factor = steps / PAPER_STEPS
-    args = []
-    for flag, value in SCHEDULE.items():
-        scaled = max(1, int(round(value * factor)))
-        if flag.endswith("reinit-every"):
-            scaled = max(scaled, 500)  # each check decodes every anchor and runs RANSAC (~1 s)
-        args += [flag, str(scaled)]
-    return args
 NO_EVAL = ["--vis", "tensorboard", "--steps-per-eval-image", "1000000", "--steps-per-eval-all-images", "1000000",
            "--steps-per-eval-batch", "0", "--steps-per-save", "1000000"]
 
 
 def ns_train_args(name: str, scene: Path, steps: int, output_dir: Path, extra: list = ()) -> list:
-    """ns-train arguments of benchmark method `name`: its preset and flags, the paper schedule scaled to
-    `steps` (atlasgs) or the atlasgs-data parser (splatfacto), no evaluation during training; `extra`
-    goes before the dataparser subcommand."""
-    method_args = METHODS[name]
-    data_args = ["atlasgs-data"] if method_args[0] == "splatfacto" else scaled_schedule(steps)
+    """ns-train arguments of benchmark method `name`: its method and variant (atlasgs: the schedule scaled
+    to `steps` by --max-num-iterations) or the atlasgs-data parser (splatfacto), no evaluation during
+    training; `extra` goes before the dataparser subcommand."""
+    method, variant = METHODS[name]
+    method_args = [method] + (["--variant", variant] if variant else [])
+    data_args = ["atlasgs-data"] if method == "splatfacto" else []
     return [*method_args, "--data", str(scene), "--max-num-iterations", str(steps), "--output-dir", str(output_dir),
             "--experiment-name", name, *NO_EVAL, *extra, *data_args]
+
+
+def export_args(config: Path, mesh_dir: Path, voxel_size: float | None, backend: str) -> list:
+    """`python -m atlasgs_ns.export` arguments (boolean options take a value, as under ns-export)."""
+    return ["--load-config", str(config), "--output-dir", str(mesh_dir),
+            *([] if voxel_size is None else ["--voxel-size", str(voxel_size)]), "--backend", backend, "--overwrite", "True"]
 
 
 def run(cmd, log: Path, env: dict | None = None) -> int:
@@ -75,24 +63,25 @@ def run(cmd, log: Path, env: dict | None = None) -> int:
         return subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT, env=env).returncode
 
 
-def train_export_evaluate(name: str, train_args: list, scene: Path, out: Path, voxel_size: float,
-                          backend: str = "torch", env: dict | None = None) -> dict:
+def train_export_evaluate(name: str, train_args: list, scene: Path, out: Path, voxel_size: float | None,
+                          backend: str = "torch", env: dict | None = None, reuse_training: bool = False) -> dict:
     """Trains one ns-train command line (train_and_measure), exports its mesh with `python -m atlasgs_ns.export`
-    and scores it with atlasgs_ns.eval.eval_mesh; files go to OUT/NAME.*. Returns the training figures and
-    the mesh metrics, or {"error": ...} naming the stage that failed."""
+    (voxel_size None: the exporter's scene-following default) and scores it with atlasgs_ns.eval.eval_mesh
+    (threshold and samples by the scene kind); files go to OUT/NAME.*. Returns the training figures and the
+    mesh metrics, or {"error": ...} naming the stage that failed. reuse_training: an existing OUT/NAME.train.json
+    (a finished training) is kept and only the export and evaluation run."""
     py = sys.executable
     started = time.time()
     train_json = out / f"{name}.train.json"
     cmd = [py, "-m", "atlasgs_ns.bench.train_and_measure", "--out", str(train_json),
            "--render-dir", str(out / f"{name}_renders"), "--", *train_args]
-    if run(cmd, out / f"{name}.train.log", env) != 0:
+    if not (reuse_training and train_json.is_file()) and run(cmd, out / f"{name}.train.log", env) != 0:
         return {"error": "training failed (see log)"}
     train = json.loads(train_json.read_text())
     config = Path(train["output_dir"]) / "config.yml"
     mesh_dir = out / f"{name}_mesh"
     export_started = time.time()
-    cmd = [py, "-m", "atlasgs_ns.export", "--load-config", str(config), "--output-dir", str(mesh_dir),
-           "--voxel-size", str(voxel_size), "--backend", backend, "--overwrite"]
+    cmd = [py, "-m", "atlasgs_ns.export", *export_args(config, mesh_dir, voxel_size, backend)]
     if run(cmd, out / f"{name}.export.log", env) != 0:
         return {**train, "error": "export failed (see log)"}
     export_seconds = time.time() - export_started
@@ -102,7 +91,9 @@ def train_export_evaluate(name: str, train_args: list, scene: Path, out: Path, v
     if run(cmd, out / f"{name}.eval.log", env) != 0:
         return {**train, "error": "evaluation failed (see log)"}
     metrics = json.loads(metrics_json.read_text())
-    return {**train, "export_seconds": round(export_seconds, 1), **metrics,
+    exported = json.loads((mesh_dir / "export.json").read_text())
+    export_info = {k: exported.get(k) for k in ("voxel_size", "depth_trunc", "background_excluded")}
+    return {**train, "export_seconds": round(export_seconds, 1), "export": export_info, **metrics,
             "total_seconds": round(time.time() - started, 1)}
 
 

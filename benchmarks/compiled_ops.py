@@ -1,4 +1,4 @@
-"""Operators dispatched by the training-step math with and without `compile_surfel_math` (CPU or GPU).
+"""Operators dispatched by the training-step math with and without `rasterizer.compile` (CPU or GPU).
 
     python benchmarks/compiled_ops.py [--anchors 3000] [--height 480 --width 640] [--device cpu]
 

@@ -24,22 +24,19 @@ from statistics import mean
 sys.path.insert(0, str(Path(__file__).parent))
 from compare_methods import NO_EVAL, train_export_evaluate  # noqa: E402
 
-DEPTH = "--pipeline.model.losses."
-ON = [f"{DEPTH}depth", "0.25"]
-ROBUST = [f"{DEPTH}depth-robust-fit", "True"]
-TURNS = [f"{DEPTH}depth-orientation-grad", "True"]  # the rasterizer's own depth: the loss may turn surfels
+# ablation name -> variant of atlasgs_ns/presets/variants.json (None: the preset's own depth term)
 VARIANTS = {
-    "off": [f"{DEPTH}depth", "0"],
-    "blended": ON,  # the default: blended depth, plain fit, gradient to centres and opacities only
+    "off": "no-depth",
+    "blended": None,  # the default: blended depth, plain fit, gradient to centres and opacities only
     # the form every preset had switched off: the same, with the gradient through the rasterizer's
     # ray-splat depth (orientation included)
-    "blended-turn": [*ON, *TURNS],
-    "blended-turn-robust": [*ON, *TURNS, *ROBUST],
-    "blended-paper-fit": [*ON, f"{DEPTH}depth-fit", "render_to_prior"],
-    "median": [*ON, f"{DEPTH}depth-form", "median"],
-    "surfel": [*ON, f"{DEPTH}depth-form", "surfel"],
-    "surfel-robust": [*ON, f"{DEPTH}depth-form", "surfel", *ROBUST],
-    "surfel-turn-robust": [*ON, f"{DEPTH}depth-form", "surfel", *TURNS, *ROBUST],
+    "blended-turn": "depth-turn",
+    "blended-turn-robust": "depth-turn-robust",
+    "blended-paper-fit": "depth-paper-fit",
+    "median": "depth-median",
+    "surfel": "depth-surfel",
+    "surfel-robust": "depth-surfel-robust",
+    "surfel-turn-robust": "depth-surfel-turn-robust",
 }
 COLUMNS = ["test_psnr", "anchors", "Acc", "Comp", "CD", "Prec", "Recall", "F1"]
 
@@ -65,7 +62,7 @@ def make_exact_copy(source: Path, target: Path) -> None:
 def train_args(scene: Path, variant: str, seed: int, steps: int, runs: Path) -> list:
     return ["atlasgs-small", "--data", str(scene), "--max-num-iterations", str(steps), "--output-dir", str(runs),
             "--experiment-name", f"{variant}-s{seed}", "--pipeline.model.seed", str(seed), *NO_EVAL,
-            *VARIANTS[variant]]
+            *(["--variant", VARIANTS[variant]] if VARIANTS[variant] else [])]
 
 
 def table(results: dict) -> str:

@@ -136,7 +136,7 @@ def train_export_eval(work: Path, name: str, data: Path, truth: Path, steps: int
     train_seconds = None if reused else round(time.perf_counter() - started, 1)  # None: an earlier run was reused
     mesh_dir = runs / f"{name}_mesh"
     sh([sys.executable, "-m", "atlasgs_ns.export", "--load-config", config, "--output-dir", mesh_dir, "--voxel-size",
-        "0.02", "--overwrite"], runs / f"{name}.export.log")
+        "0.02", "--overwrite", "True"], runs / f"{name}.export.log")
     mesh = mesh_dir / "mesh.ply"
     if true_from_scene is not None:
         import open3d as o3d

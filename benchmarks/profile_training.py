@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import sys
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -189,10 +188,9 @@ def profiler_table(trainer, first: int, count: int, rows: int) -> str:
 
 
 def main(argv: List[str] | None = None) -> None:
-    argv = sys.argv[1:] if argv is None else argv
-    if "--" not in argv:
-        raise SystemExit(__doc__)
-    split = argv.index("--")
+    from atlasgs_ns.bench.train_and_measure import setup_trainer, split_ns_train_args
+
+    own, ns_train = split_ns_train_args(argv, __doc__)
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--steps", type=int, default=600, help="ordinary training steps before measuring")
@@ -202,12 +200,10 @@ def main(argv: List[str] | None = None) -> None:
     ap.add_argument("--fps-frames", type=int, default=60)
     ap.add_argument("--dump-surfels", type=Path, default=None)
     ap.add_argument("--count-steps", type=int, default=5, help="steps over which aten operators are counted per phase")
-    args = ap.parse_args(argv[:split])
+    args = ap.parse_args(own)
 
     from atlasgs_ns.bench.render_speed import measure_fps
-    from atlasgs_ns.bench.train_and_measure import setup_trainer
-
-    config, trainer = setup_trainer(argv[split + 1 :], save_config=False)
+    config, trainer = setup_trainer(ns_train, save_config=False)
     cuda = torch.cuda.is_available()
 
     plain_seconds = run_steps(trainer, 0, args.steps)

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from atlasgs_ns.render import SurfelCamera, rasterize_surfels  # noqa: E402
+from atlasgs_ns.render import RasterizerConfig, SurfelCamera, rasterize_surfels  # noqa: E402
 
 REL_TOL, COS_TOL = 1e-3, 0.99
 OUTPUTS = ["features", "alpha", "depth", "depth_median", "normals", "normals_from_depth", "distortion",
@@ -48,7 +48,7 @@ def render(scene: dict, backend: str, weights: dict | None, **options):
     out = rasterize_surfels(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],
                             leaves["features"], cam, detached_features=leaves["detached_features"],
                             background=torch.full((leaves["features"].shape[1],), 0.3, device=scene["means"].device),
-                            backend=backend, need_depth_moments=True, **options)
+                            need_depth_moments=True, config=RasterizerConfig(backend=backend, **options))
     maps = {k: getattr(out, k).float() for k in OUTPUTS}
     if weights is None:
         g = torch.Generator(device="cpu").manual_seed(0)
@@ -60,11 +60,11 @@ def render(scene: dict, backend: str, weights: dict | None, **options):
     return {k: v.detach() for k, v in maps.items()}, grads, out.radii.detach(), weights
 
 
-def compare(name: str, scene: dict, rows: list, detached_mode: str = "separate") -> bool:
+def compare(name: str, scene: dict, rows: list, semantic_pass: str = "separate") -> bool:
     ref, gref, rref, w = render(scene, "torch", None)
-    got, ggot, rgot, _ = render(scene, "gsplat", w, detached_mode=detached_mode)
-    if detached_mode != "separate":
-        name = f"{name} [{detached_mode}]"
+    got, ggot, rgot, _ = render(scene, "gsplat", w, semantic_pass=semantic_pass)
+    if semantic_pass != "separate":
+        name = f"{name} [{semantic_pass}]"
     ok = True
     radii_eq = (rref == rgot).float().mean().item()
     # Diagnostic only: integer screen radii are not an interface output (tiles only); float rounding at
@@ -106,7 +106,7 @@ def main() -> int:
     rows, ok = [], True
     for name, scene in cases:
         ok &= compare(name, scene, rows)
-    ok &= compare(cases[-1][0], cases[-1][1], rows, detached_mode="merged")
+    ok &= compare(cases[-1][0], cases[-1][1], rows, semantic_pass="merged")
     print(f"device: {torch.cuda.get_device_name(0)}; torch backend float32 on the same device as reference")
     print("| scene | quantity | rel. L2 error / grad cosine | frac. pixels off >1e-3*max | status |")
     print("|---|---|---|---|---|")

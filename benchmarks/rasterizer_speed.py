@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from atlasgs_ns.render import SurfelCamera, rasterize_surfels  # noqa: E402
+from atlasgs_ns.render import RasterizerConfig, SurfelCamera, rasterize_surfels  # noqa: E402
 from rasterizer_parity import random_scene  # noqa: E402
 
 SIZES = [(160, 120, 3000), (160, 120, 30000), (320, 240, 30000), (640, 480, 100000)]
@@ -38,7 +38,7 @@ def time_once(scene, backend, backward: bool, options: dict) -> float:
     t0 = time.perf_counter()
     with torch.set_grad_enabled(backward):
         out = rasterize_surfels(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],
-                                leaves["features"], cam, backend=backend, **options)
+                                leaves["features"], cam, config=RasterizerConfig(backend=backend, **options))
         if backward:
             loss = out.features.sum() + out.depth.sum() + out.normals.sum() + out.distortion.sum() \
                 + out.normals_from_depth.sum() + out.depth_median.sum()

@@ -498,7 +498,7 @@ def synth_scene(tmp_path_factory):
     make_scene(root, preset="small", seed=3, rotate_world=True)
     outputs = AtlasGSDataParserConfig(data=root, eval_mode="all").setup().get_dataparser_outputs("train")
     maps = [contract.read_semantics(p, contract.image_size(f))[0]
-            for p, f in zip(outputs.metadata["semantics_filenames"], outputs.image_filenames)]
+            for p, f in zip(outputs.metadata["atlasgs_scene"].priors.semantics, outputs.image_filenames)]
     with open(root / "gt/planes.json") as f:
         planes = json.load(f)
     return root, outputs, maps, planes
@@ -507,9 +507,9 @@ def synth_scene(tmp_path_factory):
 def test_synth_scene_sfm_init_and_ceiling_from_gaussians(synth_scene):
     root, outputs, maps, gt = synth_scene
     md, scale, transform = outputs.metadata, float(outputs.dataparser_scale), outputs.dataparser_transform
-    obs = md["sfm_observations"]
-    labels = vote_labels_from_observations(len(md["points3D_xyz"]), obs["point_index"], obs["image_index"],
-                                           obs["xy"], maps)
+    obs = md["atlasgs_scene"].points.observations
+    labels = vote_labels_from_observations(len(md["points3D_xyz"]), obs.point_index, obs.image_index, obs.xy, maps)
+    np.testing.assert_array_equal(labels, md["atlasgs_scene"].points.labels.numpy())  # the dataparser's own vote
     cams = outputs.cameras.camera_to_worlds[:, :3, 3]
     indicators = PlaneIndicators(has_ceiling=True)
     with warnings.catch_warnings(record=True) as caught:

@@ -1,4 +1,4 @@
-"""The compiled training-step math (model.compile_surfel_math) computes what the eager functions compute,
+"""The compiled training-step math (model.rasterizer.compile) computes what the eager functions compute,
 forward and backward, compiles once for changing surfel counts, and is bypassed without gradients."""
 
 from __future__ import annotations

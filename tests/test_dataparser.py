@@ -57,7 +57,7 @@ def test_poses_and_points_map_back_to_original_frame(make_tiny_scene, layout, or
 
     # points
     back = normalised_to_original(outputs.metadata["points3D_xyz"].double(), transform.double(), scale)
-    ids = outputs.metadata["points3D_ids"].numpy()
+    ids = outputs.metadata["atlasgs_scene"].points.ids.numpy()
     expected_xyz = np.stack([rec.points3D[int(i)].xyz for i in ids])
     np.testing.assert_allclose(back.numpy(), expected_xyz, atol=1e-5)
 
@@ -67,9 +67,9 @@ def test_observations_index_train_images_and_points(make_tiny_scene):
     config = AtlasGSDataParserConfig(data=scene, eval_mode="interval", eval_interval=4)
     outputs = config.setup().get_dataparser_outputs(split="train")
     assert len(outputs.image_filenames) == 6  # images 0 and 4 held out
-    obs = outputs.metadata["sfm_observations"]
-    assert obs["image_index"].max() < 6 and obs["point_index"].max() < len(outputs.metadata["points3D_xyz"])
-    assert obs["xy"].shape == (obs["point_index"].shape[0], 2) and obs["xy"].shape[0] > 0
+    obs = outputs.metadata["atlasgs_scene"].points.observations
+    assert obs.image_index.max() < 6 and obs.point_index.max() < len(outputs.metadata["points3D_xyz"])
+    assert obs.xy.shape == (obs.point_index.shape[0], 2) and obs.xy.shape[0] > 0
 
 
 def test_split_indices_interval_and_errors():
@@ -85,7 +85,9 @@ def test_missing_optional_folders_warn_and_drop_keys(make_tiny_scene):
         outputs = _parse(scene)
     messages = " ".join(str(w.message) for w in record)
     assert "semantics" in messages and "depth_priors" in messages
-    assert outputs.metadata["semantics_filenames"] is None and outputs.metadata["mono_depth_filenames"] is None
+    priors = outputs.metadata["atlasgs_scene"].priors
+    assert priors.semantics is None and priors.depth is None and priors.has_normals
+    assert outputs.metadata["atlasgs_scene"].points.labels is None  # nothing to vote with
     dataset = AtlasGSDataset(outputs)
     data = dataset[0]
     assert "semantics" not in data and "mono_depth" not in data and data["mono_normal"].shape[-1] == 3
@@ -191,7 +193,7 @@ def test_map_of_the_wrong_layout_is_reported_from_its_header(make_tiny_scene):
     assert any("wrong shape (24, 32): expected [H, W, 3] normals" in str(p) for p in report.problems)
     # a folder the run does not load is not checked either
     config = AtlasGSDataParserConfig(data=scene, eval_mode="all", load_normal_priors=False, load_depth_priors=False)
-    assert config.setup().get_dataparser_outputs(split="train").metadata["mono_normal_filenames"] is None
+    assert config.setup().get_dataparser_outputs(split="train").metadata["atlasgs_scene"].priors.normals is None
 
 
 def test_trainer_config_checks_the_scene_before_writing(tmp_path):

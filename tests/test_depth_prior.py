@@ -12,9 +12,10 @@ import pytest
 import torch
 
 from atlasgs_ns.model import losses
-from atlasgs_ns.render import rasterize_surfels
+from atlasgs_ns.render import RasterizerConfig, rasterize_surfels
 from atlasgs_ns.render.types import SurfelCamera
 
+TORCH = RasterizerConfig(backend="torch")
 CAMERA = SurfelCamera(torch.eye(4), torch.tensor([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]]), 64, 48)
 TILT = math.radians(20)
 SURFACE_QUAT = [math.cos(TILT / 2), 0.0, math.sin(TILT / 2), 0.0]  # a wall tilted about the camera's y axis
@@ -31,7 +32,7 @@ def _scene(floater_opacity: float):
 
 def _render(means, quats, scales, opacities):
     colours = torch.full((means.shape[0], 3), 0.5)
-    return rasterize_surfels(means, quats, scales, opacities, colours, CAMERA, backend="torch", need_depth_moments=True)
+    return rasterize_surfels(means, quats, scales, opacities, colours, CAMERA, config=TORCH, need_depth_moments=True)
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +134,7 @@ def test_depth_planes_blend_to_the_rasterizers_depth_sums(monkeypatch):
     planes = depth_planes.surfel_inverse_depth_planes(means, quats, camera.viewmat, camera.K)
     features = torch.cat([torch.rand(means.shape[0], 3), planes], dim=-1)
     out = rasterize_surfels(means, quats, scales, opacities, features, camera, background=torch.zeros(12),
-                            backend="torch", need_depth_moments=True)
+                            config=TORCH, need_depth_moments=True)
     pixels = pixel_grid(camera.height, camera.width, out.alpha)
     inverse_depth = (out.features[..., 3:6] * pixels).sum(-1, keepdim=True)
     square = contract_inverse_depth_square(out.features[..., 6:12], pixels)
@@ -187,12 +188,12 @@ def _tilted_surfel_depth_gradients(orientation_grad: bool):
     opacities = torch.tensor([0.99])
     colours = torch.full((1, 3), 0.5)
     if orientation_grad:  # the rasterizer's own ray-splat depth
-        out = rasterize_surfels(means, quats, scales, opacities, colours, CAMERA, backend="torch")
+        out = rasterize_surfels(means, quats, scales, opacities, colours, CAMERA, config=TORCH)
         depth = out.depth
     else:  # what the model feeds the loss: the blended planes, orientation detached
         planes = surfel_inverse_depth_planes(means, quats, CAMERA.viewmat, CAMERA.K)
         out = rasterize_surfels(means, quats, scales, opacities, torch.cat([colours, planes], -1), CAMERA,
-                                background=torch.zeros(12), backend="torch")
+                                background=torch.zeros(12), config=TORCH)
         inverse = (out.features[..., 3:6] * pixel_grid(CAMERA.height, CAMERA.width, out.alpha)).sum(-1, keepdim=True)
         depth = out.alpha / inverse.clamp_min(1e-9)
         assert torch.allclose(depth, out.depth, rtol=1e-4)  # same depth, other gradient

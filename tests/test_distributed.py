@@ -69,7 +69,7 @@ def _worker(rank: int, world: int, port: int, scene: str, out: str) -> None:
     model = trainer.pipeline.model
     state = {name: p.detach().double() for name, p in model.named_parameters()}
     torch.save({"state": state, "seen": seen, "anchors": model.num_anchors,
-                "refine": dict(model.refine_totals)}, Path(out) / f"rank{rank}.pt")
+                "refine": dict(model.growth_state.totals)}, Path(out) / f"rank{rank}.pt")
     dist.barrier()
     dist.destroy_process_group()
 

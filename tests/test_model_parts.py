@@ -7,7 +7,8 @@ import torch
 
 from atlasgs_ns.model import losses
 from atlasgs_ns.model.anchor_field import decode_surfels, frustum_anchor_mask, init_anchor_params
-from atlasgs_ns.model.anchor_growth import AnchorStatistics, GrowthConfig, refine_anchors
+from atlasgs_ns.model.anchor_growth import AnchorStatistics, refine_anchors
+from atlasgs_ns.model.growth_strategy import GrowthStrategy
 from atlasgs_ns.model.decoders import SurfelDecoders
 from atlasgs_ns.model.optimizer_ops import append_rows, keep_rows, sync_optimizer_params
 from atlasgs_ns.model.voxel_grid import occupied_mask, unique_voxel_centres
@@ -67,7 +68,7 @@ def test_refine_grows_where_gradients_are_large_and_prunes_faded_anchors():
     anchors = torch.tensor([[0.05, 0.05, 0.05], [1.05, 0.05, 0.05], [2.05, 0.05, 0.05]])
     params = init_anchor_params(anchors, voxel, 4, 4, offsets_per_anchor=2)
     optimizers = {name: torch.optim.Adam([p], lr=0.01) for name, p in params.items() if name != "anchors"}
-    config = GrowthConfig(grad_threshold=1e-3, min_opacity=0.005, levels=1, min_visible_fraction=0.5, interval=8)
+    config = GrowthStrategy(grad_threshold=1e-3, min_opacity=0.005, levels=1, min_visible_fraction=0.5, interval=8)
     stats = AnchorStatistics(3, k=2, device="cpu")
     slots = torch.arange(6)
     grads = torch.tensor([5e-3, 0.0, 0.0, 0.0, 0.0, 0.0])  # only slot 0 (anchor 0) is pushed
@@ -89,7 +90,7 @@ def test_grown_anchors_start_with_the_scaling_of_their_level_cell():
     voxel = 0.1
     params = init_anchor_params(torch.tensor([[0.05, 0.05, 0.05]]), voxel, 4, 4, offsets_per_anchor=2)
     # levels of 4 and 1 voxels; slot 0 passes only the coarse threshold, slot 1 both
-    config = GrowthConfig(grad_threshold=1e-3, levels=2, level_size_factor=4, interval=1)
+    config = GrowthStrategy(grad_threshold=1e-3, levels=2, level_size_factor=4, interval=1)
     far = torch.tensor([[1.05, 0.05, 0.05], [2.05, 0.05, 0.05]])
 
     def grow(level_scaling: bool):
@@ -118,19 +119,19 @@ def test_refine_never_grows_into_occupied_voxels():
     stats = AnchorStatistics(1, k=1, device="cpu")
     stats.accumulate(torch.tensor([0]), torch.tensor([1.0]), torch.tensor([True]), torch.tensor([0]), torch.tensor([0.5]))
     result = refine_anchors(params, {}, stats, torch.tensor([[0.06, 0.04, 0.02]]), voxel,
-                            GrowthConfig(grad_threshold=1e-3, levels=1, interval=1), grow=True)
+                            GrowthStrategy(grad_threshold=1e-3, levels=1, interval=1), grow=True)
     assert result["grown"] == 0 and result["anchors"] == 1
     # the same push lands in a free voxel once the surfel has moved out of its anchor's voxel
     stats.accumulate(torch.tensor([0]), torch.tensor([1.0]), torch.tensor([True]), torch.tensor([0]), torch.tensor([0.5]))
     result = refine_anchors(params, {}, stats, torch.tensor([[0.16, 0.04, 0.02]]), voxel,
-                            GrowthConfig(grad_threshold=1e-3, levels=1, interval=1), grow=True)
+                            GrowthStrategy(grad_threshold=1e-3, levels=1, interval=1), grow=True)
     assert result["grown"] == 1 and result["anchors"] == 2
 
 
 def test_statistics_of_rarely_seen_slots_accumulate_until_judged():
     voxel = 0.1
     params = init_anchor_params(torch.tensor([[0.05, 0.05, 0.05]]), voxel, 4, 4, offsets_per_anchor=1)
-    config = GrowthConfig(grad_threshold=1e-3, levels=1, interval=10, min_visible_fraction=0.4)  # 4 views needed
+    config = GrowthStrategy(grad_threshold=1e-3, levels=1, interval=10, min_visible_fraction=0.4)  # 4 views needed
     stats = AnchorStatistics(1, k=1, device="cpu")
     far = torch.tensor([[0.35, 0.05, 0.05]])
     for refinement in range(2):  # seen twice per interval: judged only at the second refinement

@@ -79,9 +79,12 @@ def test_photometric_error_falls(trained):
 
 
 def test_anchors_grow_and_get_pruned(trained):
-    totals = trained["trainer"].pipeline.model.refine_totals
+    state = trained["trainer"].pipeline.model.growth_state
+    totals = state.totals
     assert totals["refinements"] >= 4
     assert totals["grown"] > 0 and totals["pruned"] > 0, totals
+    assert state.pending is None  # every training pass was consumed after its backward
+    assert state.stats.anchor_count.numel() == trained["trainer"].pipeline.model.num_anchors
 
 
 def test_rendered_semantics_agree_with_labels(trained):

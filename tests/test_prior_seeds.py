@@ -80,14 +80,14 @@ def test_dataparser_adds_seeds_in_the_normalised_frame(make_tiny_scene):
     scene = make_tiny_scene(n_images=4, hw=(48, 64))
     parser = AtlasGSDataParserConfig(data=scene, eval_mode="all", depth_seed_stride=4, depth_seed_cell_m=0.05).setup()
     outputs = parser.get_dataparser_outputs("train")
-    seeds = outputs.metadata["prior_seed_xyz"]
-    assert seeds.shape[0] > 100 and outputs.metadata["prior_seed_rgb"].shape == seeds.shape
+    seeds = outputs.metadata["atlasgs_scene"].prior_seeds.xyz
+    assert seeds.shape[0] > 100 and outputs.metadata["atlasgs_scene"].prior_seeds.rgb.shape == seeds.shape
     original = normalised_to_original(seeds, outputs.dataparser_transform, outputs.dataparser_scale).numpy()
     assert np.percentile(_distance_to_scene(original), 99) < 0.005
     cells = np.floor(original / 0.05).astype(int)
     assert len(np.unique(cells, axis=0)) == len(cells)  # one seed per 5 cm cell (cell means stay inside)
     test_outputs = parser.get_dataparser_outputs("test")
-    assert "prior_seed_xyz" not in test_outputs.metadata  # only the training split seeds anchors
+    assert test_outputs.metadata["atlasgs_scene"].prior_seeds is None  # only the training split seeds anchors
 
 
 def test_seeding_without_depth_priors_is_a_clear_error(make_tiny_scene):
@@ -135,7 +135,8 @@ def test_the_model_builds_anchors_from_sfm_points_and_seeds(make_tiny_scene, tmp
             pipeline = config.pipeline.setup(device="cpu", test_mode="val")
         model, metadata = pipeline.model, pipeline.datamanager.train_dataparser_outputs.metadata
         expected = unique_voxel_centres(
-            torch.cat([metadata["points3D_xyz"]] + ([metadata["prior_seed_xyz"]] if stride else [])), model.voxel_size)
+            torch.cat([metadata["points3D_xyz"]] + ([metadata["atlasgs_scene"].prior_seeds.xyz] if stride else [])),
+            model.voxel_size)
         torch.testing.assert_close(model.anchor_params["anchors"].data, expected)
         counts[stride] = model.num_anchors
     assert counts[4] > counts[0]  # seeds add anchors where the (here dense) SfM points left cells empty

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
+import tyro
 
 from atlasgs_ns.data.contract import SceneDataError
 from atlasgs_ns.data.synth.make_scene import make_scene
@@ -319,3 +320,12 @@ def test_priors_stage_runs_atlasgs_priors_on_out(processed, tmp_path, monkeypatc
     assert calls[0].scene == out and calls[0].models_dir == tmp_path / "models" and calls[0].overwrite is False
     again = process(processed["truth"] / "images", out, options, log=lambda _: None)
     assert again.ran == [] and "priors" in again.skipped and len(calls) == 1
+
+
+def test_cli_defaults_are_the_options_defaults(tmp_path):
+    """atlasgs-process-data with no options builds exactly ProcessOptions() (SfmOptions() inside): the settings
+    have one home, the options classes, and the command line only spells them."""
+    from atlasgs_ns.process.cli import ProcessDataArgs
+
+    args = tyro.cli(ProcessDataArgs, args=[str(tmp_path / "in"), str(tmp_path / "out")])
+    assert args.options() == ProcessOptions()

@@ -5,9 +5,11 @@ import math
 import pytest
 import torch
 
-from atlasgs_ns.render import SurfelCamera, rasterize_surfels
+from atlasgs_ns.render import RasterizerConfig, SurfelCamera, rasterize_surfels
 from atlasgs_ns.render.gsplat_backend import ids_from_median_channel, pack_channels, supported_channel_count
 from atlasgs_ns.render.projection import homography_and_inverse_depth, project_surfels, quat_to_rotmat
+
+TORCH = RasterizerConfig(backend="torch")
 
 F = 100.0
 
@@ -24,7 +26,7 @@ def one(mean, quat=(1.0, 0, 0, 0), scale=(0.2, 0.2), opacity=0.8, feat=(1.0, 0.5
 
 def test_facing_surfel_exact_depth_alpha_normal():
     cam = camera()
-    out = rasterize_surfels(*one((0.0, 0.0, 2.0)), cam, backend="torch")
+    out = rasterize_surfels(*one((0.0, 0.0, 2.0)), cam, config=TORCH)
     # pixel (24, 16) has centre (24.5, 16.5): 0.5 px off the splat centre.
     u = 0.5 / F * 2.0 / 0.2
     assert out.alpha[16, 24, 0].item() == pytest.approx(0.8 * math.exp(-0.5 * 2 * u * u), rel=1e-5)
@@ -38,7 +40,7 @@ def test_facing_surfel_exact_depth_alpha_normal():
     assert out.radii.tolist()[0] > 0 and out.visible.all()
     # far from the splat nothing is rendered and the background shows
     bg = torch.tensor([0.1, 0.2, 0.3])
-    out = rasterize_surfels(*one((0.0, 0.0, 2.0), scale=(0.01, 0.01)), cam, background=bg, backend="torch")
+    out = rasterize_surfels(*one((0.0, 0.0, 2.0), scale=(0.01, 0.01)), cam, background=bg, config=TORCH)
     assert out.alpha[0, 0, 0].item() == 0 and out.features[0, 0].tolist() == pytest.approx(bg.tolist())
 
 
@@ -49,7 +51,7 @@ def test_two_surfels_composite_front_to_back():
     s = torch.full((2, 2), 0.5)
     o = torch.tensor([0.6, 0.7])
     f = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
-    out = rasterize_surfels(m, q, s, o, f, cam, backend="torch")
+    out = rasterize_surfels(m, q, s, o, f, cam, config=TORCH)
     p = out.features[16, 24]
     a_back = 0.6 * math.exp(-0.5 * 2 * (0.5 / F * 3.0 / 0.5) ** 2)
     a_front = 0.7 * math.exp(-0.5 * 2 * (0.5 / F * 2.0 / 0.5) ** 2)
@@ -67,7 +69,7 @@ def test_tilted_surfel_intersection_depth_and_normal():
     cam = camera(64, 64)
     ang = math.radians(40)
     quat = (math.cos(ang / 2), math.sin(ang / 2), 0.0, 0.0)  # rotate about x: normal tilts in y-z
-    out = rasterize_surfels(*one((0.0, 0.0, 2.0), quat=quat, scale=(0.4, 0.4), opacity=0.9), cam, backend="torch")
+    out = rasterize_surfels(*one((0.0, 0.0, 2.0), quat=quat, scale=(0.4, 0.4), opacity=0.9), cam, config=TORCH)
     n = quat_to_rotmat(torch.tensor([quat]))[0, :, 2]
     n = -n if (n * torch.tensor([0.0, 0, 2])).sum() > 0 else n
     for y in (24, 32, 40):
@@ -96,7 +98,7 @@ def test_gradcheck_float64_tiny_scene():
             ("normals_from_depth", 3), ("distortion", 1)]}
 
     def f(m, q, s, o, c, e):
-        out = rasterize_surfels(m, q, s, o, c, cam, detached_features=e, backend="torch")
+        out = rasterize_surfels(m, q, s, o, c, cam, detached_features=e, config=TORCH)
         return sum((getattr(out, k) * w).sum() for k, w in wts.items())
 
     inputs = [x.clone().requires_grad_(True) for x in (means, quats, scales, opac, feats, det)]
@@ -104,7 +106,7 @@ def test_gradcheck_float64_tiny_scene():
     # gradient does not, which finite differences cannot agree with)
     assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
     # detached weights: the detached features do not pull on the geometry
-    out = rasterize_surfels(*inputs[:5], cam, detached_features=inputs[5], backend="torch")
+    out = rasterize_surfels(*inputs[:5], cam, detached_features=inputs[5], config=TORCH)
     g = torch.autograd.grad(out.detached_features.sum(), inputs[:4], allow_unused=True)
     assert all(x is None or x.abs().max() == 0 for x in g)
     assert torch.autograd.grad(out.detached_features.sum(), inputs[5])[0].abs().sum() > 0
@@ -116,7 +118,7 @@ def test_moving_camera_and_scene_together_is_invariant():
     means = torch.randn(n, 3) * torch.tensor([0.3, 0.2, 0.3]) + torch.tensor([0.0, 0, 3.0])
     quats, scales = torch.randn(n, 4), torch.rand(n, 2) * 0.08 + 0.02
     opac, feats = torch.rand(n) * 0.8 + 0.1, torch.rand(n, 3)
-    ref = rasterize_surfels(means, quats, scales, opac, feats, camera(), backend="torch")
+    ref = rasterize_surfels(means, quats, scales, opac, feats, camera(), config=TORCH)
     R = quat_to_rotmat(torch.tensor([[0.9, 0.2, -0.3, 0.1]]))[0]
     t = torch.tensor([0.5, -1.0, 2.0])
     means_w = means @ R.T + t  # world = R cam + t
@@ -131,7 +133,7 @@ def test_moving_camera_and_scene_together_is_invariant():
     quats_w = qmul(q_R.expand(n, 4), quats / quats.norm(dim=-1, keepdim=True))
     V = torch.eye(4)
     V[:3, :3], V[:3, 3] = R.T, -R.T @ t
-    moved = rasterize_surfels(means_w, quats_w, scales, opac, feats, camera(viewmat=V), backend="torch")
+    moved = rasterize_surfels(means_w, quats_w, scales, opac, feats, camera(viewmat=V), config=TORCH)
     for k in ["features", "alpha", "depth", "depth_median", "normals", "distortion"]:
         assert torch.allclose(getattr(moved, k), getattr(ref, k), atol=2e-4, rtol=1e-3), k
     assert torch.equal(moved.radii, ref.radii)
@@ -198,15 +200,15 @@ def test_bad_input_errors():
     with pytest.raises(ValueError, match="background must be"):
         rasterize_surfels(m, q, s, o, f, cam, background=torch.zeros(2))
     with pytest.raises(ValueError, match="needs CUDA"):
-        rasterize_surfels(m, q, s, o, f, cam, backend="gsplat")
+        rasterize_surfels(m, q, s, o, f, cam, config=RasterizerConfig(backend="gsplat"))
     with pytest.raises(ValueError, match="unknown backend"):
-        rasterize_surfels(m, q, s, o, f, cam, backend="cuda")
+        rasterize_surfels(m, q, s, o, f, cam, config=RasterizerConfig(backend="cuda"))
 
 
 def test_densification_gradient_and_cheap_outputs():
     cam = camera()
     m, q, s, o, f = (x.requires_grad_(True) for x in one((0.01, 0.0, 2.0)))
-    out = rasterize_surfels(m, q, s, o, f, cam, backend="torch", need_normals_from_depth=False,
+    out = rasterize_surfels(m, q, s, o, f, cam, config=TORCH, need_normals_from_depth=False,
                             need_distortion=False, need_median=False)
     assert out.normals_from_depth is None and out.distortion is None
     assert out.depth_median.abs().max() == 0
@@ -237,7 +239,7 @@ def random_surfels(n, w, h, seed, dtype, size=1.0):
 
 def render_and_grads(leaves, cam, output, weight, **opts):
     x = [t.clone().requires_grad_(True) for t in leaves]
-    out = rasterize_surfels(*x[:5], cam, detached_features=x[5], backend="torch", **opts)
+    out = rasterize_surfels(*x[:5], cam, detached_features=x[5], config=RasterizerConfig(backend="torch", **opts))
     (getattr(out, output) * weight).sum().backward()
     grads = [t.grad if t.grad is not None else torch.zeros_like(t) for t in x + [out.means2d]]
     return {k: getattr(out, k).detach() for k in MAPS}, grads
@@ -295,6 +297,6 @@ def test_fused_results_do_not_depend_on_chunking():
 def test_torch_backend_option_errors():
     m, q, s, o, f = one((0.0, 0.0, 2.0))
     with pytest.raises(ValueError, match="unknown composite"):
-        rasterize_surfels(m, q, s, o, f, camera(), backend="torch", composite="dense")
+        rasterize_surfels(m, q, s, o, f, camera(), config=RasterizerConfig(backend="torch", composite="dense"))
     with pytest.raises(ValueError, match="chunk and max_pairs must be >= 1"):
-        rasterize_surfels(m, q, s, o, f, camera(), backend="torch", chunk=0)
+        rasterize_surfels(m, q, s, o, f, camera(), config=RasterizerConfig(backend="torch", chunk=0))

@@ -185,9 +185,9 @@ def vote_labels_from_observations(
     num_classes: int = NUM_CLASSES,
     ignore_label: int = IGNORE_LABEL,
 ) -> np.ndarray:
-    """Majority label per SfM point from the dataparser's metadata["sfm_observations"] (point_index [M],
-    image_index [M], xy [M, 2] at the maps' resolution) and label maps [H, W] per image index (a list
-    or a function index -> map or None). Returns int64 [num_points], -1 where a point got no vote."""
+    """Majority label per SfM point from track observations (as in the dataparser's SfMPoints.observations:
+    point_index [M], image_index [M], xy [M, 2] at the maps' resolution) and label maps [H, W] per image index
+    (a list or a function index -> map or None). Returns int64 [num_points], -1 where a point got no vote."""
     point_index = np.asarray(_as_numpy(point_index), dtype=np.int64).reshape(-1)
     image_index = np.asarray(_as_numpy(image_index), dtype=np.int64).reshape(-1)
     xy = np.asarray(_as_numpy(xy), dtype=np.float64).reshape(-1, 2)

@@ -14,7 +14,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Tuple
 
 import torch
 
@@ -90,19 +90,27 @@ def setup_trainer(ns_train_args: List[str], save_config: bool):
     return config, trainer
 
 
-def main(argv: List[str] | None = None) -> Dict:
+def split_ns_train_args(argv: List[str] | None, usage: str) -> Tuple[List[str], List[str]]:
+    """(the script's own arguments, the ns-train command line) of `OWN ARGS -- NS-TRAIN-ARGS` (sys.argv by
+    default); exits with `usage` when there is no `--`."""
     argv = sys.argv[1:] if argv is None else argv
     if "--" not in argv:
-        raise SystemExit("usage: python -m atlasgs_ns.bench.train_and_measure --out RESULT.json -- NS-TRAIN-ARGS")
+        raise SystemExit(usage)
     split = argv.index("--")
+    return argv[:split], argv[split + 1 :]
+
+
+def main(argv: List[str] | None = None) -> Dict:
+    own, ns_train = split_ns_train_args(
+        argv, "usage: python -m atlasgs_ns.bench.train_and_measure --out RESULT.json -- NS-TRAIN-ARGS")
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--train-views", type=int, default=8, help="training views scored after training (0 = none)")
     parser.add_argument("--fps-frames", type=int, default=30, help="frames timed for the render FPS (0 = none)")
     parser.add_argument("--render-dir", type=Path, default=None, help="save a few test/train renders here")
-    args = parser.parse_args(argv[:split])
+    args = parser.parse_args(own)
 
-    config, trainer = setup_trainer(argv[split + 1 :], save_config=True)
+    config, trainer = setup_trainer(ns_train, save_config=True)
     cuda = torch.cuda.is_available()
     if cuda:
         torch.cuda.synchronize()

@@ -6,12 +6,11 @@ from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.plugins.types import MethodSpecification
 
-from atlasgs_ns.configs.presets import apply_overrides, load_preset
+from atlasgs_ns.configs.presets import apply_overrides, load_preset, preset_model_and_dataparser
 from atlasgs_ns.data.datamanager import AtlasGSDatamanagerConfig
-from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
 from atlasgs_ns.engine.optimizers import FusedAdamOptimizerConfig
 from atlasgs_ns.engine.trainer import AtlasGSPipelineConfig, AtlasGSTrainerConfig
-from atlasgs_ns.model.atlasgs_model import AtlasGSModelConfig
+from atlasgs_ns.model.schedule import PAPER_STEPS
 
 
 def _adam(lr: float, lr_final: float | None, max_steps: int) -> dict:
@@ -36,19 +35,17 @@ def optimizers(max_steps: int) -> dict:
 
 def build_trainer_config(method_name: str, scene_kind: str) -> AtlasGSTrainerConfig:
     preset = load_preset(method_name)
-    steps = int(preset["max_num_iterations"])
-    model = apply_overrides(AtlasGSModelConfig(), preset.get("model", {}), "model")
-    dataparser = apply_overrides(AtlasGSDataParserConfig(), preset.get("datamanager", {}), "datamanager")
-    machine = MachineConfig()
-    if "machine_device_type" in preset:
-        machine.device_type = preset["machine_device_type"]
+    model, dataparser = preset_model_and_dataparser(method_name)
+    machine = apply_overrides(MachineConfig(), preset.get("machine", {}), "machine")
+    trainer = dict(preset.get("trainer", {}))
+    steps = int(trainer.pop("max_num_iterations", PAPER_STEPS))  # before construction: it fits the schedule
     config = AtlasGSTrainerConfig(
         method_name=method_name,
         max_num_iterations=steps,
-        steps_per_save=int(preset.get("steps_per_save", 2000)),
+        steps_per_save=5000,
         steps_per_eval_batch=0,
-        steps_per_eval_image=int(preset.get("steps_per_eval_image", 500)),
-        steps_per_eval_all_images=int(preset.get("steps_per_eval_all_images", steps)),
+        steps_per_eval_image=500,
+        steps_per_eval_all_images=steps,
         mixed_precision=False,
         machine=machine,
         pipeline=AtlasGSPipelineConfig(
@@ -59,6 +56,7 @@ def build_trainer_config(method_name: str, scene_kind: str) -> AtlasGSTrainerCon
         viewer=ViewerConfig(num_rays_per_chunk=1 << 15),
         vis="viewer",
     )
+    apply_overrides(config, trainer, "trainer")
     config.pipeline.model.scene_kind = scene_kind  # type: ignore[attr-defined]
     return config
 

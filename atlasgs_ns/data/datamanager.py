@@ -7,7 +7,7 @@ next to the images, instead of being copied from pageable host memory at every s
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, Tuple, Type
+from typing import Dict, List, Tuple, Type
 
 import torch
 from nerfstudio.cameras.cameras import Cameras
@@ -16,6 +16,7 @@ from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatama
 from atlasgs_ns import distributed
 from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
 from atlasgs_ns.data.dataset import AtlasGSDataset
+from atlasgs_ns.model.cameras import HOST_IMAGE_SIZE
 
 
 @dataclass
@@ -52,7 +53,16 @@ class AtlasGSDatamanager(FullImageDatamanager[AtlasGSDataset]):
 
     def next_train(self, step: int) -> Tuple[Cameras, Dict]:
         camera, data = super().next_train(step)
+        camera.metadata[HOST_IMAGE_SIZE] = self._train_image_sizes()[camera.metadata["cam_idx"]]
         return camera, batch_to_device(data, self.device)
+
+    def _train_image_sizes(self) -> List[Tuple[int, int]]:
+        """(width, height) of every training camera, read once from the CPU copy of the cameras (after
+        the images were cached, which may undistort them and change the sizes)."""
+        if getattr(self, "_image_sizes", None) is None:
+            cameras = self.train_dataset.cameras
+            self._image_sizes = list(zip(cameras.width.reshape(-1).tolist(), cameras.height.reshape(-1).tolist()))
+        return self._image_sizes
 
     def next_eval(self, step: int) -> Tuple[Cameras, Dict]:
         camera, data = super().next_eval(step)

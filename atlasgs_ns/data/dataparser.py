@@ -1,8 +1,9 @@
 """The `atlasgs-data` dataparser: a scene folder in the v1 contract -> nerfstudio DataparserOutputs.
 
 Poses and SfM points are oriented, centred and scaled the way nerfstudio's COLMAP parser does it;
-the transform back to the original (metric, `sparse/0`) frame is kept in `dataparser_transform`,
-`dataparser_scale` and, for convenience, in metadata["to_original"] as a 4x4 matrix.
+the transform back to the original (metric, `sparse/0`) frame is kept in `dataparser_transform` and
+`dataparser_scale`. Everything else the model and the dataset need is one typed `SceneMetadata`
+(data/scene_metadata.py), the SfM points' semantic labels already voted along their tracks.
 """
 
 from __future__ import annotations
@@ -22,8 +23,13 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from atlasgs_ns.data import contract
 from atlasgs_ns.data.colmap_model import ColmapModel, read_colmap_model
+from atlasgs_ns.data.resize import resize_labels
+from atlasgs_ns.data.scene_metadata import (
+    SCENE_METADATA_KEY, PriorFiles, PriorSeeds, SceneMetadata, SfMPoints, TrackObservations)
+from atlasgs_ns.data.tracks import vote_point_labels_from_views
 
-MAP_FOLDERS = {"semantics": "semantics", "mono_depth": "depth_priors", "mono_normal": "normal_priors"}
+MAP_FOLDERS = {"semantics": contract.SEMANTICS_DIR, "depth": contract.DEPTH_DIR, "normals": contract.NORMALS_DIR}
+"""PriorFiles field -> the contract's folder."""
 
 
 @dataclass
@@ -57,8 +63,8 @@ class AtlasGSDataParserConfig(DataParserConfig):
 
 def skip_folders(config: AtlasGSDataParserConfig) -> List[str]:
     """The optional map folders that `config` does not load (so they are not checked either)."""
-    wanted = {"semantics": config.load_semantics, "mono_depth": config.load_depth_priors,
-              "mono_normal": config.load_normal_priors}
+    wanted = {"semantics": config.load_semantics, "depth": config.load_depth_priors,
+              "normals": config.load_normal_priors}
     return [MAP_FOLDERS[key] for key, load in wanted.items() if not load]
 
 
@@ -134,53 +140,49 @@ class AtlasGSDataParser(DataParser):
             cameras.rescale_output_resolution(scaling_factor=1.0 / factor, scale_rounding_mode="floor")
 
         stems = [_stem(v.name) for v in chosen]
-        map_files = self._find_map_files(scene, stems)
+        priors = self._find_map_files(scene, stems)
         aabb_half = self.config.scene_scale
-        points = self._points_metadata(model, transform, scale)
+        observations = _observations(model, views, indices, factor)
+        seeds = None
         if split == "train" and self.config.depth_seed_stride > 0:
-            points.update(self._depth_seed_metadata(model, chosen, map_files, images_on_disk, stems, meta,
-                                                    transform, scale))
-        metadata = {
-            **points,
-            **map_files,
-            "sfm_observations": _observations(model, views, indices, factor),
-            "scene_kind": meta.kind,
-            "depth_prior_kind": meta.depth_prior,
-            "scene_units": meta.units,
-            "scene_dir": scene,
-            "downscale_factor": factor,
-            "dataparser_scale": scale,
-            "dataparser_transform": transform,
-            "camera_centres": poses[indices, :3, 3].clone(),
-            "image_stems": stems,
-        }
+            seeds = self._depth_seeds(model, chosen, priors, images_on_disk, stems, meta, transform, scale)
+        labels = None
+        if split == "train" and priors.semantics is not None:  # only the training split initialises the model
+            labels = _voted_labels(model, chosen, priors.semantics, factor)
+        xyz = torch.from_numpy(model.points_xyz).float()
+        points = SfMPoints(
+            xyz=original_to_normalised(xyz, transform, scale),
+            rgb=torch.from_numpy(model.points_rgb),
+            ids=torch.from_numpy(model.point_ids),
+            error=torch.from_numpy(model.points_error).float(),
+            observations=observations,
+            labels=labels,
+        )
+        scene_metadata = SceneMetadata(
+            scene_dir=scene, scene_json=scene / contract.SCENE_JSON,
+            scene_kind=meta.declared_kind, units=meta.units,
+            depth_prior_kind=meta.depth_prior, downscale_factor=factor, dataparser_scale=scale,
+            dataparser_transform=transform, camera_centres=poses[indices, :3, 3].clone(), image_stems=stems,
+            points=points, priors=priors, prior_seeds=seeds,
+        )
         return DataparserOutputs(
             image_filenames=[images_on_disk[s] for s in stems],
             cameras=cameras,
             scene_box=SceneBox(aabb=torch.tensor([[-aabb_half] * 3, [aabb_half] * 3], dtype=torch.float32)),
-            metadata=metadata,
+            # points3D_*: nerfstudio's keys, which its pipeline passes to the model as seed points (splatfacto too)
+            metadata={SCENE_METADATA_KEY: scene_metadata, "points3D_xyz": points.xyz, "points3D_rgb": points.rgb},
             dataparser_transform=transform,
             dataparser_scale=scale,
         )
 
-    def _points_metadata(self, model: ColmapModel, transform: torch.Tensor, scale: float) -> Dict[str, torch.Tensor]:
-        xyz = torch.from_numpy(model.points_xyz).float()
-        xyz_normalised = (xyz @ transform[:3, :3].T + transform[:3, 3]) * scale
-        return {
-            "points3D_xyz": xyz_normalised,
-            "points3D_rgb": torch.from_numpy(model.points_rgb),
-            "points3D_ids": torch.from_numpy(model.point_ids),
-            "points3D_error": torch.from_numpy(model.points_error).float(),
-        }
-
-    def _depth_seed_metadata(self, model: ColmapModel, views, map_files, images_on_disk, stems, meta,
-                             transform: torch.Tensor, scale: float) -> Dict[str, torch.Tensor]:
+    def _depth_seeds(self, model: ColmapModel, views, priors: PriorFiles, images_on_disk, stems, meta,
+                     transform: torch.Tensor, scale: float) -> PriorSeeds:
         from atlasgs_ns.data.prior_seeds import depth_prior_seed_points, thin_to_cells, usable
 
-        prior_files = map_files.get("mono_depth_filenames")
+        prior_files = priors.depth
         if prior_files is None:
             raise contract.SceneDataError(
-                f"{Path(self.config.data) / MAP_FOLDERS['mono_depth']}: depth_seed_stride > 0 needs the depth priors"
+                f"{Path(self.config.data) / contract.DEPTH_DIR}: depth_seed_stride > 0 needs the depth priors"
             )
         xyz, rgb, alignments = depth_prior_seed_points(
             model, views, prior_files, [images_on_disk[s] for s in stems], meta.depth_prior,
@@ -194,19 +196,18 @@ class AtlasGSDataParser(DataParser):
             f"(median alignment error {100 * float(np.median(errors)) if errors else float('nan'):.1f} %)"
         )
         xyz_normalised = original_to_normalised(torch.from_numpy(xyz).float(), transform, scale)
-        return {"prior_seed_xyz": xyz_normalised, "prior_seed_rgb": torch.from_numpy(rgb)}
+        return PriorSeeds(xyz=xyz_normalised, rgb=torch.from_numpy(rgb))
 
-    def _find_map_files(self, scene: Path, stems: List[str]) -> Dict[str, Optional[List[Path]]]:
+    def _find_map_files(self, scene: Path, stems: List[str]) -> PriorFiles:
         skipped = skip_folders(self.config)
         found: Dict[str, Optional[List[Path]]] = {}
         for key, folder_name in MAP_FOLDERS.items():
             folder = scene / folder_name
+            found[key] = None
             if folder_name in skipped:
-                found[f"{key}_filenames"] = None
                 continue
             if not folder.is_dir():
                 contract.warn_missing_folder(folder)
-                found[f"{key}_filenames"] = None
                 continue
             files = contract.list_map_files(folder)
             missing = [s for s in stems if s not in files]
@@ -214,8 +215,8 @@ class AtlasGSDataParser(DataParser):
                 raise contract.SceneDataError(
                     f"{folder}: incomplete, no file for {len(missing)} image(s), e.g. '{missing[0]}'"
                 )
-            found[f"{key}_filenames"] = [files[s] for s in stems]
-        return found
+            found[key] = [files[s] for s in stems]
+        return PriorFiles(**found)
 
 
 def _opencv_w2c_to_opengl_c2w(w2c: np.ndarray) -> np.ndarray:
@@ -224,7 +225,7 @@ def _opencv_w2c_to_opengl_c2w(w2c: np.ndarray) -> np.ndarray:
     return c2w
 
 
-def _observations(model: ColmapModel, views, indices: np.ndarray, factor: int) -> Dict[str, torch.Tensor]:
+def _observations(model: ColmapModel, views, indices: np.ndarray, factor: int) -> TrackObservations:
     """SfM track observations of the chosen views: which point is seen where, in the split's image indices.
 
     Pixel coordinates are scaled by 1/factor so they index the downscaled maps.
@@ -240,11 +241,26 @@ def _observations(model: ColmapModel, views, indices: np.ndarray, factor: int) -
         image_index.append(np.full(int(known.sum()), local_index, dtype=np.int64))
         xy.append(view.keypoints_xy[valid][known] / factor)
     cat = lambda parts, shape: np.concatenate(parts) if parts else np.zeros(shape)
-    return {
-        "point_index": torch.from_numpy(cat(point_index, (0,)).astype(np.int64)),
-        "image_index": torch.from_numpy(cat(image_index, (0,)).astype(np.int64)),
-        "xy": torch.from_numpy(cat(xy, (0, 2)).astype(np.float32)),
-    }
+    return TrackObservations(
+        point_index=torch.from_numpy(cat(point_index, (0,)).astype(np.int64)),
+        image_index=torch.from_numpy(cat(image_index, (0,)).astype(np.int64)),
+        xy=torch.from_numpy(cat(xy, (0, 2)).astype(np.float32)),
+    )
+
+
+def _voted_labels(model: ColmapModel, views, semantics_files: List[Path], factor: int) -> torch.Tensor:
+    """int64 [P] majority label of each SfM point over the observations in `views` (-1: no vote), from the
+    semantic maps downscaled by `factor` as the dataset's labels are (nearest neighbour)."""
+    files = {_stem(v.name): path for v, path in zip(views, semantics_files)}
+
+    def label_map(stem: str) -> np.ndarray:
+        hw = contract.peek_map_hw(files[stem])
+        labels, _ = contract.read_semantics(files[stem], hw)
+        return resize_labels(labels, (hw[0] // factor, hw[1] // factor)) if factor > 1 else labels
+
+    observed = [(_stem(v.name), v.keypoints_xy / factor, v.keypoint_point_ids) for v in views]
+    voted = vote_point_labels_from_views(model.point_ids, model.points_xyz, observed, label_map)
+    return torch.from_numpy(voted.labels)
 
 
 def normalised_to_original(points: torch.Tensor, transform: torch.Tensor, scale: float) -> torch.Tensor:

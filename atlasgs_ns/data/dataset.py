@@ -3,7 +3,7 @@
 Keys added to each batch (all at the image's own, possibly downscaled, resolution):
   semantics          uint8 [H,W] labels, 255 = ignore (argmax of soft labels when given as probabilities)
   semantics_probs    float32 [H,W,4], only for soft pseudo-labels
-  mono_depth         float32 [H,W,1] affine-invariant depth (or disparity, see metadata["depth_prior_kind"])
+  mono_depth         float32 [H,W,1] affine-invariant depth (or disparity: SceneMetadata.depth_prior_kind)
   mono_depth_valid   bool [H,W,1]
   mono_normal        float32 [H,W,3] unit normals, OpenCV camera frame, facing the camera
   mono_normal_valid  bool [H,W,1]
@@ -21,6 +21,7 @@ import torch
 from nerfstudio.data.datasets.base_dataset import InputDataset
 
 from atlasgs_ns.data import contract
+from atlasgs_ns.data.scene_metadata import scene_metadata
 from atlasgs_ns.data.resize import resize_image, resize_labels, resize_masked, resize_normals, resize_probabilities
 
 
@@ -49,8 +50,9 @@ class AtlasGSDataset(InputDataset):
         hw = self._camera_hw(image_idx)
         original_hw = self._original_hw(image_idx)
         out: Dict[str, torch.Tensor] = {}
+        priors = scene_metadata(self.metadata).priors
 
-        semantics_files = self.metadata.get("semantics_filenames")
+        semantics_files = priors.semantics
         if semantics_files is not None:
             labels, probs = contract.read_semantics(semantics_files[image_idx], original_hw)
             if probs is not None:
@@ -61,14 +63,14 @@ class AtlasGSDataset(InputDataset):
                 labels = resize_labels(labels, hw)
             out["semantics"] = torch.from_numpy(labels)
 
-        depth_files = self.metadata.get("mono_depth_filenames")
+        depth_files = priors.depth
         if depth_files is not None:
             depth, valid = contract.read_depth_prior(depth_files[image_idx], original_hw)
             depth, valid = resize_masked(depth, valid, hw)
             out["mono_depth"] = torch.from_numpy(depth)[..., None]
             out["mono_depth_valid"] = torch.from_numpy(valid)[..., None]
 
-        normal_files = self.metadata.get("mono_normal_filenames")
+        normal_files = priors.normals
         if normal_files is not None:
             normals, valid = contract.read_normal_prior(normal_files[image_idx], original_hw)
             normals, valid = resize_normals(normals, valid, hw)

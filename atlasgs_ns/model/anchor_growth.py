@@ -1,4 +1,5 @@
-"""Anchor growing and pruning (the Scaffold-GS multi-level scheme, paper appendix thresholds).
+"""Anchor growing and pruning (the Scaffold-GS multi-level scheme, paper appendix thresholds); driven by
+model/growth_strategy.py, whose GrowthStrategy holds the thresholds.
 
 Statistics are accumulated per surfel slot (anchor * K + k) and per anchor between refinements:
 - the screen-space positional gradient norm of each rendered surfel (densification signal);
@@ -8,8 +9,7 @@ Statistics are accumulated per surfel slot (anchor * K + k) and per anchor betwe
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Dict, Tuple
+from typing import TYPE_CHECKING, Dict, Tuple
 
 import torch
 from jaxtyping import Float, Int
@@ -19,25 +19,8 @@ from atlasgs_ns.model.anchor_field import new_anchor_rows
 from atlasgs_ns.model.optimizer_ops import append_rows, keep_rows
 from atlasgs_ns.model.voxel_grid import occupied_mask, voxel_keys
 
-
-@dataclass
-class GrowthConfig:
-    start_step: int = 1500
-    stop_step: int = 20000
-    interval: int = 100
-    grad_threshold: float = 2e-4
-    """Threshold on the mean screen-space gradient norm (in NDC-like units: pixels / (0.5 * image size))."""
-    min_opacity: float = 0.005
-    levels: int = 3
-    level_size_factor: int = 4
-    """Level i grows anchors on a grid of voxel * factor^(levels-1-i), with threshold * 2^i."""
-    min_visible_fraction: float = 0.4
-    """A slot or anchor is judged once it was in view in at least fraction * interval steps (Scaffold-GS:
-    0.8 * 0.5 of its check interval). Statistics of rows not yet judged keep accumulating across
-    refinements, so surfels seen from few views are judged too, just later."""
-    max_anchors: int = 2_000_000
-    level_scaling: bool = True
-    """New anchors start with the scaling of the level cell that grew them (Scaffold-GS); False = one voxel."""
+if TYPE_CHECKING:  # the strategy calls these functions with itself as their configuration
+    from atlasgs_ns.model.growth_strategy import GrowthStrategy
 
 
 class AnchorStatistics:
@@ -81,13 +64,13 @@ class AnchorStatistics:
         self.steps = 0
 
 
-def min_visible_count(config: GrowthConfig) -> float:
+def min_visible_count(config: GrowthStrategy) -> float:
     return max(1.0, config.min_visible_fraction * config.interval)
 
 
 @torch.no_grad()
 def grow_candidates(params: nn.ParameterDict, stats: AnchorStatistics, surfel_positions: Float[Tensor, "AK 3"],
-                    voxel_size: float, config: GrowthConfig) -> Tuple[Tensor, Tensor, Tensor]:
+                    voxel_size: float, config: GrowthStrategy) -> Tuple[Tensor, Tensor, Tensor]:
     """New anchor positions [B,3], the index of the anchor each grows from [B] and the cell size of the
     level that grew it [B] (its initial scaling, as in Scaffold-GS: coarse cells start with large surfels)."""
     min_count = min_visible_count(config)
@@ -124,7 +107,7 @@ def _unique_first(keys: Tensor) -> Tuple[Tensor, Tensor]:
 
 
 @torch.no_grad()
-def prune_mask(stats: AnchorStatistics, config: GrowthConfig) -> Tensor:
+def prune_mask(stats: AnchorStatistics, config: GrowthStrategy) -> Tensor:
     """[A] True for anchors to remove: seen often enough and all K opacities below the threshold."""
     judged = stats.anchor_count >= min_visible_count(config)
     mean_max_opacity = stats.opacity_sum / stats.anchor_count.clamp_min(1.0)
@@ -133,7 +116,7 @@ def prune_mask(stats: AnchorStatistics, config: GrowthConfig) -> Tensor:
 
 @torch.no_grad()
 def refine_anchors(params: nn.ParameterDict, optimizers: Dict[str, torch.optim.Optimizer], stats: AnchorStatistics,
-                   surfel_positions: Float[Tensor, "AK 3"], voxel_size: float, config: GrowthConfig,
+                   surfel_positions: Float[Tensor, "AK 3"], voxel_size: float, config: GrowthStrategy,
                    grow: bool) -> Dict[str, int]:
     """Grows (if `grow`) then prunes anchors in place; returns counts.
 
@@ -161,3 +144,12 @@ def refine_anchors(params: nn.ParameterDict, optimizers: Dict[str, torch.optim.O
         keep_rows(params, optimizers, ~remove)
     stats.restart_judged(judged_slots, judged_anchors, keep=~remove, grown=grown)
     return {"grown": grown, "pruned": pruned, "anchors": int(params["anchors"].shape[0])}
+
+
+def __getattr__(name: str):
+    """Run configs (config.yml) written before the strategy refactor name its class GrowthConfig here."""
+    if name == "GrowthConfig":
+        from atlasgs_ns.model.growth_strategy import GrowthStrategy
+
+        return GrowthStrategy
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, field
 from typing import Dict, List, Literal, Optional, Tuple, Type
 
@@ -16,19 +15,21 @@ from pytorch_msssim import SSIM
 from torch import Tensor, nn
 
 from atlasgs_ns import distributed
+from atlasgs_ns.data.contract import resolve_scene_kind
+from atlasgs_ns.data.scene_metadata import scene_metadata
 from atlasgs_ns.model import losses
 from atlasgs_ns.model.anchor_field import decode_surfels, frustum_anchor_mask, init_anchor_params
-from atlasgs_ns.model.anchor_growth import AnchorStatistics, GrowthConfig, refine_anchors
 from atlasgs_ns.model.cameras import to_surfel_camera
 from atlasgs_ns.model.decoders import SurfelDecoders
 from atlasgs_ns.model.depth_planes import PLANE_CHANNELS, surfel_inverse_depth_planes
+from atlasgs_ns.model.growth_strategy import GrowthPass, GrowthStrategy
 from atlasgs_ns.model.image_metrics import ImageMetrics
 from atlasgs_ns.model.optimizer_ops import sync_optimizer_params
+from atlasgs_ns.model.schedule import PAPER_STEPS
 from atlasgs_ns.model.structure import StructureConfig, StructureTerms, build_plane_indicators
 from atlasgs_ns.model.visualise import semantic_colormap
 from atlasgs_ns.model.voxel_grid import unique_voxel_centres
-from atlasgs_ns.render import rasterize_surfels
-from atlasgs_ns.render.interface import resolve_backend
+from atlasgs_ns.render import RasterizerConfig, rasterize_surfels
 from atlasgs_ns.render.projection import contract_inverse_depth_square, pixel_grid
 
 
@@ -61,9 +62,10 @@ class LossWeights:
     distortion_start: int = 3000
     normal_consistency: float = 0.05
     normal_consistency_start: int = 7000
-    compile: bool = False
-    """torch.compile each image-space loss (fixed image sizes: compiled once each, ~1000 small kernel
-    launches per step fused into a few). Costs compile time at the first steps; needs a C++/Triton toolchain."""
+
+    def __setstate__(self, state: dict) -> None:
+        state.pop("compile", None)  # run configs before the one compile switch (model.rasterizer.compile)
+        self.__dict__.update(state)
 
 
 @dataclass
@@ -78,25 +80,31 @@ class AtlasGSModelConfig(ModelConfig):
     mlp_width: int = 32
     max_initial_scale_voxels: float = 0.0
     """Cap the initial anchor scaling (neighbour spacing) at this many voxels; 0 = no cap (Scaffold-GS)."""
-    growth: GrowthConfig = field(default_factory=GrowthConfig)
+    schedule_steps: int = PAPER_STEPS
+    """The training length the step fields of growth, losses and structure are written for (the defaults:
+    the paper's 40k schedule). `ns-train --max-num-iterations N` scales them to N (model/schedule.py),
+    except those given on the command line."""
+    growth: GrowthStrategy = field(default_factory=GrowthStrategy)
     losses: LossWeights = field(default_factory=LossWeights)
     structure: StructureConfig = field(default_factory=StructureConfig)
-    rasterizer_backend: Literal["auto", "gsplat", "torch"] = "auto"
-    """'auto' follows the device: gsplat on CUDA, the bundled pure-torch rasterizer elsewhere."""
-    semantic_pass: Literal["separate", "merged"] = "separate"
-    """gsplat only: "merged" carries the semantic gradient in the main pass (one backward instead of two)."""
+    rasterizer: RasterizerConfig = field(default_factory=RasterizerConfig)
+    """Backend, semantic pass, compile (the one torch.compile switch of a training step) and chunking."""
     near_plane: float = 0.01
     background_color: Literal["black", "white", "random"] = "random"
-    compile_surfel_math: bool = False
-    """torch.compile the per-surfel and per-pixel math of a training step around the rasterizer kernels
-    (decoding, ray-transform preparation, depth/normal finish, structure terms): the step is bound by the
-    host launching small kernels. Compiles during the first steps; needs a C++/Triton toolchain. Off in the
-    presets until measured on the GPU."""
     frustum_margin: float = 0.15
     """Decode only anchors projecting inside the image grown by this fraction per side."""
     seed: int = 0
     scene_kind: Literal["indoor", "urban"] = "indoor"
-    """'urban' has a ground plane and no ceiling (used by the Atlanta-world structure terms)."""
+    """'urban' has a ground plane and no ceiling (used by the Atlanta-world structure terms). A scene whose
+    scene.json names another kind is refused (data/contract/scene_kind.py)."""
+
+    def __setstate__(self, state: dict) -> None:
+        """Loads run configs (config.yml) written before RasterizerConfig: their three flat fields move into it."""
+        if "rasterizer" not in state:
+            state["rasterizer"] = RasterizerConfig(backend=state.pop("rasterizer_backend", "auto"),
+                                                   semantic_pass=state.pop("semantic_pass", "separate"),
+                                                   compile=bool(state.pop("compile_surfel_math", False)))
+        self.__dict__.update(state)
 
 
 BACKGROUNDS = {"black": (0.0, 0.0, 0.0), "white": (1.0, 1.0, 1.0)}
@@ -111,14 +119,14 @@ class AtlasGSModel(Model):
 
     # ----------------------------------------------------------------------------------------- setup
     def populate_modules(self) -> None:
-        metadata = self.kwargs.get("metadata", {}) or {}
-        scale = float(metadata.get("dataparser_scale", 1.0))
-        self.voxel_size = self.config.voxel_size_m * scale
+        scene = scene_metadata(self.kwargs.get("metadata"))
+        self.scene_kind = resolve_scene_kind(self.config.scene_kind, scene.scene_kind, scene.scene_json)
+        self.voxel_size = self.config.voxel_size_m * scene.dataparser_scale
         if self.seed_points is None or self.seed_points[0].shape[0] == 0:
             raise ValueError("atlasgs needs SfM points to build its anchor grid; the scene's points3D is empty")
         seeds = self.seed_points[0].float()
-        if metadata.get("prior_seed_xyz") is not None:  # dataparser depth_seed_stride > 0
-            seeds = torch.cat([seeds, metadata["prior_seed_xyz"].to(seeds)], 0)
+        if scene.prior_seeds is not None:  # dataparser depth_seed_stride > 0
+            seeds = torch.cat([seeds, scene.prior_seeds.xyz.to(seeds)], 0)
         anchors = unique_voxel_centres(seeds, self.voxel_size)
         self.anchor_params = init_anchor_params(
             anchors, self.voxel_size, self.config.feature_dim, self.config.semantic_dim,
@@ -129,18 +137,16 @@ class AtlasGSModel(Model):
         self.decoders = SurfelDecoders(
             self.config.feature_dim, self.config.semantic_dim, self.config.offsets_per_anchor, self.config.mlp_width
         )
-        self.depth_prior_kind = str(metadata.get("depth_prior_kind", "depth"))
-        self.planes = build_plane_indicators(metadata, self.config.scene_kind, self.config.structure)
-        self.structure = StructureTerms(self.planes, self.config.structure, metadata)
+        self.depth_prior_kind = scene.depth_prior_kind
+        self.planes = build_plane_indicators(scene, self.scene_kind, self.config.structure)
+        self.structure = StructureTerms(self.planes, self.config.structure, scene)
         self.ssim = SSIM(data_range=1.0, size_average=True, channel=3)
-        self.loss_fns = losses.loss_functions(compiled=self.config.losses.compile)
+        self.loss_fns = losses.loss_functions(compiled=self.config.rasterizer.compile)
         self.image_metrics = ImageMetrics()
-        self.stats = AnchorStatistics(anchors.shape[0], self.config.offsets_per_anchor, "cpu")
+        self.growth_state = self.config.growth.initialize_state(anchors.shape[0], self.config.offsets_per_anchor)
         self.step = 0
         self.optimizers: Dict[str, torch.optim.Optimizer] = {}
-        self._last_pass = None
         self.background_override: Optional[Tensor] = None
-        self.refine_totals = {"grown": 0, "pruned": 0, "refinements": 0}
 
     @property
     def num_anchors(self) -> int:
@@ -153,7 +159,8 @@ class AtlasGSModel(Model):
             self.anchor_params[name] = nn.Parameter(
                 param.data.new_zeros((count,) + tuple(param.shape[1:])), requires_grad=param.requires_grad
             )
-        self.stats.reset(count, self.anchor_params["anchors"].device)
+        self.growth_state = self.config.growth.initialize_state(count, self.config.offsets_per_anchor,
+                                                                self.anchor_params["anchors"].device)
         return super().load_state_dict(state_dict, **kwargs)
 
     def get_param_groups(self) -> Dict[str, List[nn.Parameter]]:
@@ -186,11 +193,6 @@ class AtlasGSModel(Model):
             return torch.rand(3, device=device) if self.training else torch.zeros(3, device=device)
         return torch.tensor(BACKGROUNDS[self.config.background_color], device=device)
 
-    def _backend_options(self) -> Dict[str, str]:
-        if resolve_backend(self.config.rasterizer_backend, self.device) == "gsplat":
-            return {"detached_mode": self.config.semantic_pass}
-        return {}
-
     def _depth_active(self) -> bool:
         w = self.config.losses
         return self.training and w.depth > 0 and self.step >= w.depth_start
@@ -206,7 +208,7 @@ class AtlasGSModel(Model):
         if not isinstance(camera, Cameras):
             raise TypeError("AtlasGSModel renders nerfstudio Cameras, not ray bundles")
         cam = to_surfel_camera(camera.to(self.device))
-        compiled = self.config.compile_surfel_math
+        compiled = self.config.rasterizer.compile
         selected = frustum_anchor_mask(self.anchor_params["anchors"], cam.viewmat, cam.K, cam.width, cam.height,
                                        self.config.near_plane, self.config.frustum_margin, compiled=compiled)
         centre = camera.camera_to_worlds.reshape(3, 4)[:, 3].to(self.device)
@@ -222,10 +224,10 @@ class AtlasGSModel(Model):
             full_background = torch.cat([background, background.new_zeros(PLANE_CHANNELS)])
         out = rasterize_surfels(
             surfels.means, surfels.quats, surfels.scales, surfels.opacities, colors, cam,
-            near=self.config.near_plane, background=full_background, backend=self.config.rasterizer_backend,
+            near=self.config.near_plane, background=full_background,
             detached_features=semantic_probs, need_median=not self.training or depth_form == "median",
             need_distortion=not self.training or self._distortion_active(),
-            need_depth_moments=depth_form == "surfel" and not planes, compiled=compiled, **self._backend_options(),
+            need_depth_moments=depth_form == "surfel" and not planes, config=self.config.rasterizer,
         )
         rgb, inverse_depth, inverse_depth_square = out.features[..., :3], out.inverse_depth, out.inverse_depth_square
         prior_depth = out.depth_median if depth_form == "median" else out.depth  # what the depth loss penalises
@@ -239,7 +241,7 @@ class AtlasGSModel(Model):
         alpha = out.alpha
         semantics = out.detached_features
         if self.training:
-            self._last_pass = (surfels, out, selected)
+            self.config.growth.step_pre_backward(self.growth_state, self.step, GrowthPass(surfels, out))
             extra = {"surfel_means": surfels.means, "surfel_quats": surfels.quats,
                      "surfel_semantic_probs": semantic_probs, "world_to_camera_rotation": cam.viewmat[:3, :3]}
         else:  # display maps for the viewer and logged images; no training step needs them
@@ -269,39 +271,12 @@ class AtlasGSModel(Model):
     # ------------------------------------------------------------------------------- anchor refining
     @torch.no_grad()
     def _after_step(self, step: int) -> None:
-        if self._last_pass is None:
+        if self.growth_state.pending is None:  # no training pass since the last step: nothing to judge
             return
-        surfels, out, selected = self._last_pass
-        self._last_pass = None
-        growth = self.config.growth
-        if self.structure.due_for_reinit(step):
+        if self.structure.due_for_reinit(step):  # before refinement edits the anchors it decodes
             self._reinitialise_planes()
-        if step >= growth.stop_step and step > growth.start_step:
-            return
-        device = self.anchor_params["anchors"].device
-        if self.stats.grad_sum.device != device or self.stats.anchor_count.numel() != self.num_anchors:
-            self.stats.reset(self.num_anchors, device)
-        grad = out.means2d.grad
-        if grad is not None:
-            scale = grad.new_tensor([out.alpha.shape[1] / 2.0, out.alpha.shape[0] / 2.0])
-            grad_norm = (grad * scale).norm(dim=-1)  # NDC units, as the 2e-4 threshold of Scaffold-GS expects
-            anchor_ids = surfels.decoded_anchor_ids
-            max_opacity = torch.full((self.num_anchors,), -1.0, device=device)
-            max_opacity.scatter_reduce_(0, surfels.anchor_index, surfels.opacities.detach(), reduce="amax")
-            self.stats.accumulate(surfels.slot_index, grad_norm, out.visible, anchor_ids, max_opacity[anchor_ids])
-        if step >= growth.start_step and step % growth.interval == 0 and self.stats.steps > 0:
-            params = self.anchor_params
-            scaling = torch.exp(params["scaling"][:, :3])
-            positions = (params["anchors"][:, None, :] + params["offsets"] * scaling[:, None, :]).reshape(-1, 3)
-            stats = self.stats
-            distributed.sum_over_ranks_([stats.grad_sum, stats.slot_count, stats.anchor_count, stats.opacity_sum])
-            result = refine_anchors(params, self.optimizers, self.stats, positions, self.voxel_size,
-                                    growth, grow=step < growth.stop_step)
-            distributed.check_same_shapes(list(params.items()), f"anchor refinement at step {step}")
-            distributed.broadcast_(list(params.values()))
-            self.refine_totals["grown"] += result["grown"]
-            self.refine_totals["pruned"] += result["pruned"]
-            self.refine_totals["refinements"] += 1
+        self.config.growth.step_post_backward(self.anchor_params, self.optimizers, self.growth_state, step,
+                                              self.voxel_size)
 
     @torch.no_grad()
     def _reinitialise_planes(self) -> None:
@@ -335,6 +310,7 @@ class AtlasGSModel(Model):
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
         w = self.config.losses
         gt = self._gt_rgb(batch, outputs["background"])
+        losses.move_ssim_window(self.ssim, gt)
         loss = {"rgb_loss": self.loss_fns.photometric_loss(outputs["rgb"], gt, self.ssim, w.ssim_lambda)}
         render_valid = outputs["accumulation"].detach() > 0.5
         if "mono_depth" in batch and w.depth > 0 and self.step >= w.depth_start:
@@ -368,12 +344,12 @@ class AtlasGSModel(Model):
             return out
         if terms.active_3d(self.step):
             l3d = terms.loss_3d(outputs["surfel_means"], outputs["surfel_quats"], outputs["surfel_semantic_probs"],
-                                compiled=self.config.compile_surfel_math)
+                                compiled=self.config.rasterizer.compile)
             if l3d is not None:
                 out["structure_3d_loss"] = weight * l3d
         if terms.active_2d(self.step):
             l2d = terms.loss_2d(outputs["world_to_camera_rotation"], outputs["depth_normals"], outputs["semantics_probs"],
-                                compiled=self.config.compile_surfel_math)
+                                compiled=self.config.rasterizer.compile)
             if l2d is not None:
                 out["structure_2d_loss"] = weight * l2d
         return out

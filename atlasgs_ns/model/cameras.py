@@ -2,10 +2,24 @@
 
 from __future__ import annotations
 
+from typing import Tuple
+
 import torch
 from nerfstudio.cameras.cameras import Cameras
 
 from atlasgs_ns.render.types import SurfelCamera
+
+HOST_IMAGE_SIZE = "host_image_size"
+"""Camera metadata key of (width, height) as Python ints, set by the training datamanager: the cameras'
+own width and height live on the device, and reading them back would make the host wait for the GPU."""
+
+
+def image_size(camera: Cameras) -> Tuple[int, int]:
+    """(width, height) of a single camera, from its host-side metadata when it has them."""
+    size = (camera.metadata or {}).get(HOST_IMAGE_SIZE)
+    if size is not None:
+        return int(size[0]), int(size[1])
+    return int(camera.width.reshape(())), int(camera.height.reshape(()))
 
 
 def to_surfel_camera(camera: Cameras, camera_to_world=None) -> SurfelCamera:
@@ -16,10 +30,11 @@ def to_surfel_camera(camera: Cameras, camera_to_world=None) -> SurfelCamera:
     c2w_cv = torch.eye(4, device=c2w.device, dtype=c2w.dtype)
     c2w_cv[:3, :4] = c2w
     c2w_cv[:3, 1:3] = -c2w_cv[:3, 1:3]  # OpenGL (y up, z back) -> OpenCV (y down, z forward)
-    viewmat = torch.linalg.inv(c2w_cv)
+    viewmat = torch.linalg.inv_ex(c2w_cv).inverse  # linalg.inv would read its error code back from the device
     K = torch.eye(3, device=c2w.device, dtype=c2w.dtype)
     K[0, 0] = camera.fx.reshape(())
     K[1, 1] = camera.fy.reshape(())
     K[0, 2] = camera.cx.reshape(())
     K[1, 2] = camera.cy.reshape(())
-    return SurfelCamera(viewmat=viewmat, K=K, width=int(camera.width.reshape(())), height=int(camera.height.reshape(())))
+    width, height = image_size(camera)
+    return SurfelCamera(viewmat=viewmat, K=K, width=width, height=height)

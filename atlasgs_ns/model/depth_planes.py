@@ -16,6 +16,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
+from atlasgs_ns.device_values import small_constant
 from atlasgs_ns.render.projection import inverse_depth_square_coeffs, quat_to_rotmat
 
 MIN_GRAZING_COS = 0.05
@@ -35,6 +36,6 @@ def surfel_inverse_depth_planes(
     n = quat_to_rotmat(quats.detach())[:, :, 2] @ R_cw.T.detach()  # normals, camera frame
     facing = (n * mu.detach()).sum(-1, keepdim=True)
     edge_on = facing.abs() < MIN_GRAZING_COS * mu.detach().norm(dim=-1, keepdim=True)
-    n = torch.where(edge_on, torch.tensor([0.0, 0.0, 1.0], dtype=n.dtype, device=n.device).expand_as(n), n)
-    r = (n @ torch.linalg.inv(K.detach()).to(n)) / (n * mu).sum(-1, keepdim=True)
+    n = torch.where(edge_on, small_constant([0.0, 0.0, 1.0], n).expand_as(n), n)
+    r = (n @ torch.linalg.inv_ex(K.detach()).inverse.to(n)) / (n * mu).sum(-1, keepdim=True)
     return torch.cat([r, inverse_depth_square_coeffs(r)], dim=-1)

@@ -18,6 +18,15 @@ def photometric_loss(pred: Float[Tensor, "H W 3"], gt: Float[Tensor, "H W 3"], s
     return (1.0 - ssim_lambda) * l1 + ssim_lambda * (1.0 - ssim)
 
 
+def move_ssim_window(ssim_module, like: Tensor) -> None:
+    """Moves pytorch_msssim's Gaussian window to `like`'s device and dtype. The SSIM module keeps it as a
+    plain attribute (not a buffer: model.to(device) leaves it on the CPU) and copies it to the image's
+    device in every call, a blocking host->device copy; once moved, that copy is a no-op."""
+    win = ssim_module.win
+    if win.device != like.device or win.dtype != like.dtype:
+        ssim_module.win = win.to(like.device, like.dtype)
+
+
 def fit_scale_shift(
     source: Float[Tensor, "M"], target: Float[Tensor, "M"], weights: Optional[Float[Tensor, "M"]] = None
 ) -> tuple[Tensor, Tensor]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional
+from typing import Dict, Optional
 
 import torch
 import torch.nn.functional as F
@@ -14,13 +14,12 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor
 
 from atlasgs_ns.atlanta.frames import planes_to_original
-from atlasgs_ns.atlanta.init import PlaneInitConfig, init_from_sfm, maybe_reinitialise, vote_labels_from_observations
+from atlasgs_ns.atlanta.init import PlaneInitConfig, init_from_sfm, maybe_reinitialise
 from atlasgs_ns.atlanta.losses import structure_loss_2d, structure_loss_3d
 from atlasgs_ns.atlanta.planes import PlaneIndicators
 from atlasgs_ns.atlanta.wall_directions import estimate_wall_directions, to_tensor, wall_direction_loss
 from atlasgs_ns.compiled import maybe_compiled
-from atlasgs_ns.data import contract
-from atlasgs_ns.data.resize import resize_labels
+from atlasgs_ns.data.scene_metadata import SceneMetadata
 from atlasgs_ns.render.projection import quat_to_rotmat
 
 
@@ -46,38 +45,17 @@ def surfel_normals_world(quats: Float[Tensor, "N 4"]) -> Float[Tensor, "N 3"]:
     return quat_to_rotmat(F.normalize(quats, dim=-1))[..., :, 2]
 
 
-def _label_maps_loader(metadata: Dict):
-    files: Optional[List] = metadata.get("semantics_filenames")
-    factor = int(metadata.get("downscale_factor", 1))
-    if files is None:
-        return None
-
-    def load(index: int):
-        if index >= len(files):
-            return None
-        hw = contract.peek_map_hw(files[index])
-        labels, _ = contract.read_semantics(files[index], hw)
-        return resize_labels(labels, (hw[0] // factor, hw[1] // factor)) if factor > 1 else labels
-
-    return load
-
-
-def build_plane_indicators(metadata: Dict, scene_kind: str, config: StructureConfig) -> PlaneIndicators:
-    """Plane indicators initialised from the semantically lifted SfM points (majority vote along tracks)."""
+def build_plane_indicators(scene: SceneMetadata, scene_kind: str, config: StructureConfig) -> PlaneIndicators:
+    """Plane indicators initialised from the semantically lifted SfM points (labels voted by the dataparser)."""
     planes = PlaneIndicators(has_ceiling=scene_kind == "indoor")
-    loader = _label_maps_loader(metadata)
     if not config.enabled:
         return planes
-    if loader is None or "sfm_observations" not in metadata:
+    if scene.points.labels is None:
         warnings.warn("no semantics: plane indicators start invalid; the structure terms stay off until the "
                       "semantic Gaussians provide an estimate")
         return planes
-    xyz = metadata["points3D_xyz"]
-    obs = metadata["sfm_observations"]
-    labels = vote_labels_from_observations(len(xyz), obs["point_index"], obs["image_index"], obs["xy"], loader)
-    scale = float(metadata.get("dataparser_scale", 1.0))
-    result = init_from_sfm(planes, xyz, labels, metadata.get("camera_centres"), scale=scale,
-                           transform=metadata.get("dataparser_transform"), config=config.init)
+    result = init_from_sfm(planes, scene.points.xyz, scene.points.labels.numpy(), scene.camera_centres,
+                           scale=scene.dataparser_scale, transform=scene.dataparser_transform, config=config.init)
     if result["original"] is not None:
         CONSOLE.print(f"Plane indicators from SfM points (original frame, metres): {result['original'].as_dict()}")
     return planes
@@ -86,13 +64,12 @@ def build_plane_indicators(metadata: Dict, scene_kind: str, config: StructureCon
 class StructureTerms:
     """Re-initialisation schedule and losses; holds no parameters (those live in PlaneIndicators)."""
 
-    def __init__(self, planes: PlaneIndicators, config: StructureConfig, metadata: Dict):
+    def __init__(self, planes: PlaneIndicators, config: StructureConfig, scene: SceneMetadata):
         self.planes = planes
         self.config = config
-        self.scale = float(metadata.get("dataparser_scale", 1.0))
-        self.transform = metadata.get("dataparser_transform")
-        centres = metadata.get("camera_centres")
-        self.camera_centres = None if centres is None else torch.as_tensor(centres).float()
+        self.scale = scene.dataparser_scale
+        self.transform = scene.dataparser_transform
+        self.camera_centres = scene.camera_centres.float()
         self.wall_directions: Optional[Tensor] = None
         self.last_report: Dict = {}
 

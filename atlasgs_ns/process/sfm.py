@@ -36,7 +36,8 @@ class SfmOptions:
     overlap: int = 10
     loop_stride: int = 10
     vocab_tree: Optional[Path] = None
-    num_threads: int = 1
+    num_threads: int = -1
+    """pycolmap's CPU threads (-1: all; 1 makes the result reproducible)."""
     seed: int = 0
     min_registered_fraction: float = 0.5
 

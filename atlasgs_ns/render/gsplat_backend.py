@@ -1,7 +1,9 @@
 """gsplat 1.4.0 backend (CUDA): its fused 2DGS projection, tile binning and rasterization kernels.
 
-We call the low-level kernels rather than `rasterization_2dgs`, which sidesteps its pitfalls
-(../shared/DESIGN.md section 5) and makes the outputs mean what the torch backend computes:
+We call the low-level kernels rather than `rasterization_2dgs`, which sidesteps its pitfalls (it pads odd
+channel counts with uninitialised memory after the depth channel, rotates normals with camera 0 only,
+squeezes surf_normals for one camera and blends splat-centre depth) and makes the outputs mean what the
+torch backend computes:
 - channel padding: we pad with zeros ourselves, *before* the depth channel, so the kernel's
   distortion and median (which read the last channel) see the splat depth, never garbage;
 - normals: taken straight from the kernel, i.e. in the camera frame (no rotation with camera 0);
@@ -10,7 +12,7 @@ We call the low-level kernels rather than `rasterization_2dgs`, which sidesteps 
   inverse-depth plane r_i (1/z_i(P) = r_i . P, exact for planar splats) as 3 extra channels and
   turn it into intersection depth per pixel (interface.finish_render); the median surfel's id
   comes from a second, forward-only 1-channel pass, and its intersection depth is evaluated in torch.
-- detached features (semantics) cost a second kernel call; `detached_mode="merged"` moves their gradient
+- detached features (semantics) cost a second kernel call; RasterizerConfig.semantic_pass="merged" moves their gradient
   into the main pass as zero-valued channels (x - x.detach()) and keeps only a forward-only call for the
   values, saving the second backward.
 - densification gradient: our own zero perturbation of the ray transform (projection.perturb_centre),
@@ -29,6 +31,7 @@ from torch import Tensor
 
 from atlasgs_ns.compiled import maybe_compiled
 
+from .config import RasterizerConfig
 from .projection import TILE_SIZE, homography_and_inverse_depth, inverse_depth_square_coeffs, perturb_centre
 from .types import RawRender
 
@@ -100,9 +103,7 @@ def rasterize_gsplat(
     need_distortion: bool = True,
     need_median: bool = True,
     need_depth_moments: bool = False,
-    radius_clip: float = 0.0,
-    detached_mode: str = "separate",
-    compiled: bool = False,
+    config: Optional[RasterizerConfig] = None,
 ) -> RawRender:
     from gsplat.cuda._wrapper import (
         fully_fused_projection_2dgs,
@@ -111,6 +112,7 @@ def rasterize_gsplat(
         rasterize_to_pixels_2dgs,
     )
 
+    config = config or RasterizerConfig()
     f32 = torch.float32
     means, quats, scales, opacities, features = (x.to(f32) for x in (means, quats, scales, opacities, features))
     viewmat, K = viewmat.to(f32), K.to(f32)
@@ -119,7 +121,7 @@ def rasterize_gsplat(
 
     radii, means2d, depths, ray_transforms, normals = fully_fused_projection_2dgs(
         means, quats, scales3, viewmat[None], K[None], width, height,
-        near_plane=near, far_plane=far, radius_clip=radius_clip, packed=False,
+        near_plane=near, far_plane=far, radius_clip=config.radius_clip, packed=False,
     )
     radii = torch.where(radii > 0, radii, torch.zeros_like(radii))  # [1, N]
     tiles_x, tiles_y = math.ceil(width / TILE_SIZE), math.ceil(height / TILE_SIZE)
@@ -138,11 +140,11 @@ def rasterize_gsplat(
             dummy, width, height, TILE_SIZE, offsets, flatten_ids, distloss=distloss,
         )
 
-    if detached_mode not in ("separate", "merged"):
-        raise ValueError(f"gsplat backend: detached_mode must be 'separate' or 'merged', got {detached_mode!r}")
-    merged = detached_features is not None and detached_mode == "merged" and torch.is_grad_enabled()
+    if config.semantic_pass not in ("separate", "merged"):
+        raise ValueError(f"gsplat backend: semantic_pass must be 'separate' or 'merged', got {config.semantic_pass!r}")
+    merged = detached_features is not None and config.semantic_pass == "merged" and torch.is_grad_enabled()
     det = None if detached_features is None else detached_features.to(f32)
-    prepare = maybe_compiled(main_pass_inputs, compiled, dynamic=True)
+    prepare = maybe_compiled(main_pass_inputs, config.compile, dynamic=True)
     T, inv_depth, colors = prepare(ray_transforms[0], densify, features, depths[0], det if merged else None,
                                    need_depth_moments)
     moments = 6 if need_depth_moments else 0

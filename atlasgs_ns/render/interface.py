@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal, Optional
+from typing import Optional
 
 import torch
 from jaxtyping import Float
@@ -10,11 +10,10 @@ from torch import Tensor
 
 from atlasgs_ns.compiled import maybe_compiled
 
+from .config import Backend, RasterizerConfig
 from .depth_normals import normals_from_depth
 from .projection import contract_inverse_depth_square, pixel_grid
 from .types import RawRender, SurfelCamera, SurfelRenderOutput
-
-Backend = Literal["auto", "gsplat", "torch"]
 
 
 def _check_inputs(means, quats, scales, opacities, features, camera, background, detached_features):
@@ -141,14 +140,12 @@ def rasterize_surfels(
     near: float = 0.01,
     far: float = 1e10,
     background: Optional[Float[Tensor, "C"]] = None,
-    backend: Backend = "auto",
     detached_features: Optional[Float[Tensor, "N D"]] = None,
     need_normals_from_depth: bool = True,
     need_distortion: bool = True,
     need_median: bool = True,
     need_depth_moments: bool = False,
-    compiled: bool = False,
-    **backend_options,
+    config: Optional[RasterizerConfig] = None,
 ) -> SurfelRenderOutput:
     """Render 2D Gaussian surfels from one camera; every output is differentiable w.r.t. every input.
 
@@ -158,7 +155,6 @@ def rasterize_surfels(
         camera: world->camera viewmat (OpenCV) and pixel intrinsics.
         near, far: surfels whose centre camera z is outside [near, far] are culled.
         background: [C] added as background * (1 - alpha) to `features`.
-        backend: "auto" (gsplat for CUDA tensors, torch otherwise), "gsplat" or "torch".
         detached_features: [N, D] composited in the same pass with detached blending weights
             (gradient reaches only these features): `out.detached_features`, no background.
             On gsplat this costs a second, forward-cheap kernel call; on torch one extra matmul.
@@ -166,16 +162,14 @@ def rasterize_surfels(
             (they come back as None / None / zeros). need_depth_moments: also blend 1/z_i^2
             (`out.inverse_depth_square`, six more channels), for losses on every surfel's depth. On gsplat, the median needs a second
             forward-only pass and distortion is free; on torch distortion costs a little.
-        compiled: run the per-surfel and per-pixel math around the kernels through torch.compile in
-            training steps (gsplat: the ray-transform and channel preparation; both: finish_render).
-        backend_options: torch: chunk (surfels per tile and step, default 64), radius_clip;
-            gsplat: radius_clip, detached_mode ("separate" or "merged": detached-feature gradients
-            carried by the main pass, one backward instead of two; same values and gradients).
+        config: backend ("auto": gsplat for CUDA tensors, torch otherwise), semantic pass, compile,
+            chunking and clipping, in one RasterizerConfig (render/config.py; default: its defaults).
 
     Output semantics (frames, orientation, normalisation) are documented on SurfelRenderOutput.
     """
+    config = config or RasterizerConfig()
     _check_inputs(means, quats, scales, opacities, features, camera, background, detached_features)
-    name = resolve_backend(backend, means.device)
+    name = resolve_backend(config.backend, means.device)
     dtype = means.dtype
     viewmat = camera.viewmat.to(dtype)
     K = camera.K.to(dtype)
@@ -188,11 +182,11 @@ def rasterize_surfels(
     if name == "torch":
         from .torch_backend import rasterize_torch
 
-        raw = rasterize_torch(**common, **backend_options)
+        raw = rasterize_torch(**common, config=config)
     else:
         from .gsplat_backend import rasterize_gsplat
 
-        raw = rasterize_gsplat(**common, need_median=need_median, compiled=compiled, **backend_options)
+        raw = rasterize_gsplat(**common, need_median=need_median, config=config)
     if not need_median:
         raw.median_ids = None
-    return finish_render(raw, camera, background, need_normals_from_depth, name, compiled=compiled)
+    return finish_render(raw, camera, background, need_normals_from_depth, name, compiled=config.compile)

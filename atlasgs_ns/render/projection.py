@@ -14,6 +14,8 @@ import torch
 from jaxtyping import Float, Int, Bool
 from torch import Tensor
 
+from atlasgs_ns.device_values import small_constant
+
 # Constants of gsplat's 2DGS rasterizer, used identically by the torch backend.
 ALPHA_MAX = 0.999
 ALPHA_MIN = 1.0 / 255.0
@@ -74,7 +76,7 @@ def project_surfels(
     T = intrinsics_without_skew(K) @ frame
 
     # Bounding box of the 3-sigma ellipse (gsplat: "compute AABB").
-    test = T.new_tensor([1.0, 1.0, -1.0])
+    test = small_constant([1.0, 1.0, -1.0], T)
     M0, M1, M2 = T[:, 0], T[:, 1], T[:, 2]
     dist = (test * M2 * M2).sum(-1)
     ok = dist != 0

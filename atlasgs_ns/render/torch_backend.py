@@ -30,7 +30,8 @@ from .projection import (
     TILE_SIZE,
     TRANSMITTANCE_MIN,
 )
-from .torch_composite import DEFAULT_MAX_PAIRS, CompositeResult, composite_tiles_fused
+from .config import RasterizerConfig
+from .torch_composite import CompositeResult, composite_tiles_fused
 
 
 @dataclass
@@ -66,7 +67,7 @@ def bin_surfels_to_tiles(
         w = x1 - x0
         n_per = w * (y1 - y0)
         total = int(n_per.sum())
-        owner = torch.repeat_interleave(torch.arange(ids.numel(), device=dev), n_per)
+        owner = torch.repeat_interleave(torch.arange(ids.numel(), device=dev), n_per, output_size=total)
         start = torch.cumsum(n_per, 0) - n_per
         local = torch.arange(total, device=dev) - start[owner]
         tx = x0[owner] + local % w[owner]
@@ -212,16 +213,15 @@ def rasterize_torch(
     detached_features: Optional[Float[Tensor, "N E"]] = None,
     need_distortion: bool = True,
     need_depth_moments: bool = False,
-    chunk: int = 64,
-    radius_clip: float = 0.0,
-    composite: str = "fused",
-    max_pairs: int = DEFAULT_MAX_PAIRS,
+    config: Optional[RasterizerConfig] = None,
 ) -> "RawRender":
-    """Torch backend of `rasterize_surfels` (options: chunk, radius_clip, composite, max_pairs)."""
+    """Torch backend of `rasterize_surfels` (reads config.chunk, radius_clip, composite, max_pairs)."""
     from .projection import homography_and_inverse_depth, inverse_depth_square_coeffs, perturb_centre, project_surfels
     from .types import RawRender
 
-    proj = project_surfels(means, quats, scales, viewmat, K, width, height, near, far, radius_clip)
+    config = config or RasterizerConfig()
+    chunk, composite = config.chunk, config.composite
+    proj = project_surfels(means, quats, scales, viewmat, K, width, height, near, far, config.radius_clip)
     densify = torch.zeros(means.shape[0], 2, dtype=means.dtype, device=means.device,
                           requires_grad=torch.is_grad_enabled())
     T = perturb_centre(proj.ray_transforms, densify)
@@ -235,7 +235,7 @@ def rasterize_torch(
     args = (W, proj.means2d, opacities, channels, proj.depths, bins, width, height)
     if composite == "fused":
         comp = composite_tiles_fused(*args, detached_channels=detached_features,
-                                     need_distortion=need_distortion, chunk=chunk, max_pairs=max_pairs)
+                                     need_distortion=need_distortion, chunk=chunk, max_pairs=config.max_pairs)
     elif composite == "autograd":
         comp = composite_tiles_autograd(*args, detached_channels=detached_features,
                                         need_distortion=need_distortion, chunk=chunk)

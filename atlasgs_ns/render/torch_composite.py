@@ -216,6 +216,7 @@ class _TileComposite(torch.autograd.Function):
         done_flat = done.view(-1)
         median = torch.full((R,), -1, dtype=torch.long, device=dev)
         last = torch.empty(R, dtype=torch.long, device=dev)
+        stopped = torch.zeros(R + 1, dtype=torch.bool, device=dev)  # slot R: where pairs that go on write
         saved: list[_Step] = []
 
         for c0, c1, act in _steps(counts, done, L, chunk, n_px, max_pairs):
@@ -244,13 +245,15 @@ class _TileComposite(torch.autograd.Function):
                 dist.index_add_(0, gp, 2.0 * (wd * (1.0 - t_before) - w * wd_before))
                 wd_sum.index_add_(0, gp, wd)
             log_t.index_add_(0, gp, torch.where(included, la, torch.zeros_like(la)))
-            done_flat[gp[pr.valid & ~included]] = True
+            # index writes, not boolean masks: a mask's size would have to be read back from the device
+            stopped[torch.where(pr.valid & ~included, gp, R)] = True
+            done_flat |= stopped[:R]
             # median: the last included pair entered with T > 0.5, per pixel
             med = included & (t_before > 0.5)
             order = torch.where(med, torch.arange(f.numel(), device=dev), torch.full_like(f, -1))
             last.fill_(-1).scatter_reduce_(0, gp, order, "amax")
-            hit = (last >= 0).nonzero().squeeze(1)
-            median[hit] = sid.index_select(0, last.index_select(0, hit))
+            if f.numel() > 0:
+                median = torch.where(last >= 0, sid.index_select(0, last.clamp_min(0)), median)
 
             if not state.keep:
                 continue

@@ -57,7 +57,8 @@ def write_gt_mesh(gt_dir: Path, geometry: SceneGeometry, world: WorldTransform) 
 
 def planes_record(geometry: SceneGeometry, world: WorldTransform) -> dict:
     """gt/planes.json content: n_g (up), d_f with d_f + n_g.p = 0 on the floor, d_c with d_c - n_g.p = 0
-    on the ceiling (None outdoors), wall directions (canonical horizontal angles) and their world normals."""
+    on the ceiling (None outdoors), wall directions (canonical horizontal angles) and their world normals, and
+    the walls as segments (`wall_segments_record`)."""
     up = world.up
     floor_offset = -float(up @ world.translation)
     ceiling = None if geometry.ceiling_height is None else float(geometry.ceiling_height + up @ world.translation)
@@ -71,10 +72,28 @@ def planes_record(geometry: SceneGeometry, world: WorldTransform) -> dict:
         "ceiling_offset": ceiling,
         "wall_directions_deg": list(geometry.wall_directions_deg),
         "wall_normals": normals,
+        "wall_segments": wall_segments_record(geometry, world),
         "world_from_canonical": world.matrix.tolist(),
         "convention": "d_f + n_g.p = 0 on the floor, d_c - n_g.p = 0 on the ceiling, n_g points up; "
         "wall_directions_deg are horizontal angles in the canonical frame (world_from_canonical maps it to the world)",
     }
+
+
+def wall_segments_record(geometry: SceneGeometry, world: WorldTransform) -> list:
+    """One entry per wall of an indoor room (world frame): unit normal into the room, offset d with
+    n.p + d = 0, the two ends on the floor and the wall height. Empty outdoors."""
+    if geometry.floor_polygon is None or geometry.ceiling_height is None:
+        return []
+    polygon = geometry.floor_polygon
+    out = []
+    for i in range(len(polygon)):
+        a, b = polygon[i], polygon[(i + 1) % len(polygon)]
+        edge = (b - a) / np.linalg.norm(b - a)
+        normal = world.rotation @ np.array([-edge[1], edge[0], 0.0])  # inward for a CCW outline
+        ends = world.apply(np.array([[a[0], a[1], 0.0], [b[0], b[1], 0.0]]))
+        out.append({"normal": normal.tolist(), "offset": -float(normal @ ends[0]), "endpoints": ends.tolist(),
+                    "height": float(geometry.ceiling_height)})
+    return out
 
 
 def dir_size(path: Path) -> int:
