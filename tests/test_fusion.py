@@ -68,7 +68,8 @@ def test_fusion_recovers_room_within_1cm(room, backend):
 
 @pytest.mark.parametrize("backend", [_backend_param(b) for b in BACKENDS])
 def test_constant_depth_frame_gives_nonempty_mesh(backend):
-    # DESIGN.md section 5: open3d 0.20's legacy TSDF returns 0 triangles here; this must fail then.
+    # open3d 0.20.0's legacy ScalableTSDFVolume returns 0 triangles here (0.19.0: ~85k; the reason the package
+    # excludes 0.20.0): this must fail then.
     K = np.array([[120.0, 0, 64], [0, 120.0, 48], [0, 0, 1]])
     frame = DepthFrame(depth=np.full((96, 128), 1.5, np.float32), K=K, viewmat=np.eye(4))
     mesh = fuse_tsdf([frame], voxel_size=0.01, backend=backend, device="cpu", progress=False)

@@ -206,4 +206,82 @@ def test_cli_errors_name_the_file(tmp_path, room, capsys):
     assert f"{garbage}: file ends inside element 'vertex'" in err(["--pred", str(garbage), "--scene", str(scene)])
     no_model = tmp_path / "no_model"
     write_mesh(no_model / "gt" / "mesh.ply", gt)
-    assert f"{no_model}: no COLMAP model found" in err(["--pred", str(pred), "--scene", str(no_model)])
+    assert f"{no_model}: no COLMAP sparse model: expected {no_model / 'sparse/0'}" in err(
+        ["--pred", str(pred), "--scene", str(no_model)])
+    (no_model / "sparse/0").mkdir(parents=True)  # the contract's rule: a model folder must hold a whole model
+    (no_model / "sparse/0/cameras.bin").write_bytes(b"")
+    assert f"{no_model / 'sparse/0'}: incomplete COLMAP model" in err(["--pred", str(pred), "--scene", str(no_model)])
+
+
+def test_visible_mask_max_depth():
+    cam = PinholeCamera(K, np.eye(4), 160, 120)
+    depth = np.full((120, 160), 2.0, np.float32)
+    pts = np.array([[-0.1, 0, 1.0], [-0.1, 0, 1.9], [-0.1, 0, 2.04]])
+    assert visible_mask(pts, [cam], [depth], 0.05).tolist() == [True, True, True]
+    assert visible_mask(pts, [cam], [depth], 0.05, max_depth=1.5).tolist() == [True, False, False]
+    with pytest.raises(ValueError, match="max_depth must be positive"):
+        visible_mask(pts, [cam], [depth], 0.05, max_depth=0.0)
+
+
+def _scene_of_kind(tmp_path, room, kind):
+    gt, cams = room
+    scene = tmp_path / kind
+    write_mesh(scene / "gt" / "mesh.ply", gt)
+    _write_colmap_text(scene / "sparse" / "0", cams)
+    (scene / "scene.json").write_text(json.dumps({"kind": kind}))
+    return scene
+
+
+def test_urban_scenes_are_scored_at_the_urban_threshold(tmp_path, room):
+    from atlasgs_ns.eval.eval_mesh import EvalMeshArgs, resolve_eval_scale
+    from atlasgs_ns.eval.scale import depth_percentile
+
+    gt, cams = room
+    pred = write_mesh(tmp_path / "pred.ply", gt.translated([0.08, 0.08, 0.08]))  # every face 8 cm off: in at 25 cm, out at 5
+    scores = {}
+    for kind in ("indoor", "urban"):
+        scene = _scene_of_kind(tmp_path, room, kind)
+        out = tmp_path / f"{kind}.json"
+        entrypoint(["--pred", str(pred), "--scene", str(scene), "--output", str(out), "--n-samples", "20000"])
+        scores[kind] = json.loads(out.read_text())
+    indoor, urban = scores["indoor"], scores["urban"]
+    assert indoor["scene_kind"] == "indoor" and indoor["threshold_m"] == 0.05 and indoor["max_depth_m"] is None
+    assert urban["scene_kind"] == "urban" and urban["threshold_m"] == 0.25
+    assert urban["Recall"] > 90.0 > 40.0 > indoor["Recall"], (urban["Recall"], indoor["Recall"])
+    expected = depth_percentile(render_depth(gt, cams, backend="torch", device="cpu"), 95.0)
+    assert urban["max_depth_m"] == pytest.approx(expected, rel=0.02) and urban["max_depth_m"] < 3.5
+    kind, scale = resolve_eval_scale(EvalMeshArgs(pred=pred, scene=tmp_path / "urban"), tmp_path / "urban")
+    assert (kind, scale.threshold, scale.n_samples, scale.max_depth_percentile) == ("urban", 0.25, 2_000_000, 95.0)
+    kind, scale = resolve_eval_scale(EvalMeshArgs(pred=pred, scene=tmp_path / "urban", threshold=0.1, n_samples=5),
+                                     tmp_path / "urban")
+    assert (scale.threshold, scale.n_samples) == (0.1, 5)  # explicit options win
+    # an explicit max depth replaces the percentile: 1 m keeps less of the room than the default
+    out = tmp_path / "near.json"
+    entrypoint(["--pred", str(pred), "--scene", str(tmp_path / "urban"), "--output", str(out), "--n-samples", "20000",
+                "--max-depth", "1.0"])
+    near = json.loads(out.read_text())
+    assert near["max_depth_m"] == 1.0 and near["n_gt_points"] < urban["n_gt_points"]
+    out = tmp_path / "all.json"
+    entrypoint(["--pred", str(pred), "--scene", str(tmp_path / "urban"), "--output", str(out), "--n-samples", "20000",
+                "--max-depth", "inf"])
+    assert json.loads(out.read_text())["max_depth_m"] is None
+
+
+def test_eval_scale_errors_name_the_problem(tmp_path, room, capsys):
+    gt, _ = room
+    pred = write_mesh(tmp_path / "pred.ply", gt)
+    scene = _scene_of_kind(tmp_path, room, "urban")
+
+    def err(argv):
+        with pytest.raises(SystemExit) as exc:
+            entrypoint(argv)
+        assert exc.value.code == 2
+        return capsys.readouterr().err
+
+    base = ["--pred", str(pred), "--scene", str(scene)]
+    assert "--threshold must be positive, got 0.0" in err(base + ["--threshold", "0"])
+    assert "--n-samples must be positive, got -3" in err(base + ["--n-samples", "-3"])
+    assert "--max-depth must be positive, got 0.0" in err(base + ["--max-depth", "0"])
+    (scene / "scene.json").write_text(json.dumps({"kind": "city"}))
+    message = err(base)
+    assert str(scene / "scene.json") in message and "unknown \"kind\" value 'city'" in message

@@ -5,7 +5,8 @@ Protocol of `evaluate_mesh`:
      each with a fresh generator seeded with `seed` (identical meshes give identical samples).
   2. Render the GT mesh's z-depth from every camera and keep the samples of both meshes that pass
      the visibility rule of `atlasgs_ns.eval.culling` (in some camera's image, in front of it, and
-     no more than `depth_tolerance` (default: `threshold`) behind the GT surface seen there).
+     no more than `depth_tolerance` (default: `threshold`) behind the GT surface seen there, and no
+     farther than `max_depth` from it; `max_depth_percentile` sets it from the GT depth the cameras see).
   3. With d(p) = distance from a kept pred sample to the nearest kept GT sample and d*(p*) the reverse:
        Acc = mean d (cm), Comp = mean d* (cm), CD = (Acc + Comp) / 2 (cm),
        Prec = mean[d < threshold] (%), Recall = mean[d* < threshold] (%), F1 = 2 P R / (P + R) (%).
@@ -15,11 +16,13 @@ from __future__ import annotations
 
 from typing import Literal, Optional, Sequence
 
+import numpy as np
 import torch
 
 from atlasgs_ns.eval.culling import visible_mask
 from atlasgs_ns.eval.depth_render import as_cameras, render_depth
 from atlasgs_ns.eval.nearest import NNBackend, nearest_distances
+from atlasgs_ns.eval.scale import depth_percentile
 from atlasgs_ns.fusion.mesh import TriangleMesh, sample_surface_points
 from atlasgs_ns.fusion.tsdf_open3d import open3d_available
 from atlasgs_ns.fusion.tsdf_torch import resolve_device
@@ -62,11 +65,14 @@ def evaluate_mesh(
     nn_backend: Optional[NNBackend] = None,
     depth_tolerance: Optional[float] = None,
     device: Optional[str | torch.device] = "auto",
+    max_depth: Optional[float] = None,
+    max_depth_percentile: Optional[float] = None,
 ) -> dict:
     """Acc, Comp, CD (cm) and Prec, Recall, F1 (%) of `pred` against `gt`, protocol in the module doc.
 
     cameras: sequence of (K [3, 3], viewmat [4, 4] world->camera OpenCV, width, height).
-    Returns the six metrics plus threshold_m, n_pred_points / n_gt_points (kept samples) and the
+    max_depth (metres) wins over max_depth_percentile (of the valid GT depth over all cameras); neither: no limit.
+    Returns the six metrics plus threshold_m, max_depth_m, n_pred_points / n_gt_points (kept samples) and the
     backends used. Raises ValueError for empty meshes, no cameras or nothing visible.
     """
     if pred.is_empty():
@@ -82,11 +88,19 @@ def evaluate_mesh(
     render_backend, nn = choose_eval_backends(backend, nn_backend, dev)
     tol = threshold if depth_tolerance is None else float(depth_tolerance)
 
+    if max_depth is not None and not max_depth > 0:
+        raise ValueError(f"max_depth must be positive, got {max_depth}")
+    if max_depth_percentile is not None and not 0 < max_depth_percentile <= 100:
+        raise ValueError(f"max_depth_percentile must be in (0, 100], got {max_depth_percentile}")
+
     gt_depths = render_depth(gt, cams, backend=render_backend, device=dev)
+    if max_depth is None and max_depth_percentile is not None:
+        max_depth = depth_percentile(gt_depths, max_depth_percentile)
+    far = None if max_depth is None or not np.isfinite(max_depth) else float(max_depth)
     pred_pts = sample_surface_points(pred, n_samples, seed)
     gt_pts = sample_surface_points(gt, n_samples, seed)
-    pred_pts = pred_pts[visible_mask(pred_pts, cams, gt_depths, tol, device=dev)]
-    gt_pts = gt_pts[visible_mask(gt_pts, cams, gt_depths, tol, device=dev)]
+    pred_pts = pred_pts[visible_mask(pred_pts, cams, gt_depths, tol, device=dev, max_depth=far)]
+    gt_pts = gt_pts[visible_mask(gt_pts, cams, gt_depths, tol, device=dev, max_depth=far)]
     if len(gt_pts) == 0:
         raise ValueError("no ground-truth surface is visible from the cameras (check poses and frames)")
     if len(pred_pts) == 0:
@@ -105,6 +119,8 @@ def evaluate_mesh(
         "Recall": 100.0 * recall,
         "F1": 100.0 * f1,
         "threshold_m": float(threshold),
+        "max_depth_m": far,
+        "n_samples": int(n_samples),
         "n_pred_points": int(len(pred_pts)),
         "n_gt_points": int(len(gt_pts)),
         "render_backend": render_backend,

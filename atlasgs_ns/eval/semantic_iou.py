@@ -81,7 +81,7 @@ def evaluate_run(args: EvalSemanticsArgs) -> Dict[str, Dict[str, float]]:
         raise contract.SceneDataError(f"{args.scene / 'gt' / 'semantics'}: missing (ground-truth labels are needed)")
     _, pipeline, _, _ = eval_setup(args.load_config, test_mode="test")
     dataset = pipeline.datamanager.train_dataset if args.split == "train" else pipeline.datamanager.eval_dataset
-    stems = dataset.metadata.get("image_stems") or [Path(p).stem for p in dataset.image_filenames]
+    stems = [Path(p).stem for p in dataset.image_filenames]
     rendered, pseudo = ConfusionMatrix(), ConfusionMatrix()
     pipeline.model.eval()
     with torch.no_grad():

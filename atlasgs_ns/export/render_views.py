@@ -7,6 +7,7 @@ Works for any nerfstudio model whose `get_outputs_for_camera` renders a whole `C
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 from typing import Iterator, Literal, Optional
 
 import numpy as np
@@ -31,6 +32,55 @@ def original_viewmat(camera_to_world_ns: torch.Tensor, transform: torch.Tensor, 
     return np.linalg.inv(original)
 
 
+def _scene(pipeline):
+    """The atlasgs-data parser's SceneMetadata of the training split, or None for any other dataparser."""
+    from atlasgs_ns.data.scene_metadata import SCENE_METADATA_KEY, SceneMetadata
+
+    scene = pipeline.datamanager.train_dataparser_outputs.metadata.get(SCENE_METADATA_KEY)
+    return scene if isinstance(scene, SceneMetadata) else None
+
+
+def _to_original(pipeline, xyz: torch.Tensor) -> np.ndarray:
+    from atlasgs_ns.data.dataparser import normalised_to_original
+
+    outputs = pipeline.datamanager.train_dataparser_outputs
+    return normalised_to_original(xyz.double().cpu(), outputs.dataparser_transform.double().cpu(),
+                                  float(outputs.dataparser_scale)).numpy()
+
+
+def sfm_points_original(pipeline) -> Optional[np.ndarray]:
+    """float [N, 3] the run's SfM points in the original COLMAP frame, or None when its dataparser gives none
+    (only the atlasgs-data parser's scene metadata holds them)."""
+    scene = _scene(pipeline)
+    if scene is None or len(scene.points.xyz) == 0:
+        return None
+    return _to_original(pipeline, scene.points.xyz)
+
+
+def prior_points_original(pipeline, stride: int = 8) -> Optional[np.ndarray]:
+    """float [N, 3] the surface the depth priors see, original frame: the run's depth-prior seeds when it was
+    trained with them, else the training views' priors aligned to the SfM points the same way (every
+    `stride`-th pixel); None when the scene has no depth priors or none aligns."""
+    from atlasgs_ns.data import contract
+    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.prior_seeds import depth_prior_seed_points
+
+    scene = _scene(pipeline)
+    if scene is None:
+        return None
+    if scene.prior_seeds is not None and len(scene.prior_seeds.xyz):
+        return _to_original(pipeline, scene.prior_seeds.xyz)
+    if not scene.priors.has_depth:
+        return None
+    model = read_colmap_model(contract.find_sparse_dir(scene.scene_dir))
+    by_stem = {Path(v.name).stem: v for v in model.views}
+    views = [by_stem[stem] for stem in scene.image_stems]
+    xyz, _, _ = depth_prior_seed_points(model, views, scene.priors.depth,
+                                        pipeline.datamanager.train_dataparser_outputs.image_filenames,
+                                        scene.depth_prior_kind, stride)
+    return xyz if len(xyz) else None
+
+
 def intrinsics(camera: Cameras) -> np.ndarray:
     K = np.eye(3)
     K[0, 0], K[1, 1] = float(camera.fx.reshape(())), float(camera.fy.reshape(()))
@@ -40,10 +90,13 @@ def intrinsics(camera: Cameras) -> np.ndarray:
 
 @torch.no_grad()
 def render_depth_frames(pipeline, depth_output: DepthOutput = "depth", min_accumulation: float = 0.5,
-                        downscale: int = 1, progress=None, split: str = "train") -> Iterator[DepthFrame]:
+                        downscale: int = 1, progress=None, split: str = "train",
+                        semantics: bool = False) -> Iterator[DepthFrame]:
     """Yields one DepthFrame per view of `split` ('train' or 'eval'), metric depth, original frame.
 
     Pixels whose accumulated opacity is below `min_accumulation` are marked invalid (depth 0).
+    semantics: also carry the rendered class probabilities ("semantics_probs", renormalised per pixel;
+    KeyError when the model renders none).
     """
     model = pipeline.model
     manager = pipeline.datamanager
@@ -67,9 +120,16 @@ def render_depth_frames(pipeline, depth_output: DepthOutput = "depth", min_accum
         depth = out[key][..., 0].float()
         valid = out["accumulation"][..., 0] >= min_accumulation
         depth_m = torch.where(valid & torch.isfinite(depth), depth / scale, torch.zeros_like(depth))
+        probs = None
+        if semantics:
+            if "semantics_probs" not in out:
+                raise KeyError(f"the model renders no 'semantics_probs' (it has: {sorted(out)})")
+            blended = out["semantics_probs"].float()  # sum_i w_i p_i: sums to the accumulation
+            probs = (blended / blended.sum(-1, keepdim=True).clamp_min(1e-6)).cpu().numpy()
         yield DepthFrame(
             depth=depth_m.cpu().numpy(),
             K=intrinsics(camera),
             viewmat=original_viewmat(camera.camera_to_worlds.reshape(3, 4), transform, scale),
             rgb=out["rgb"].clamp(0, 1).float().cpu().numpy(),
+            semantics=probs,
         )

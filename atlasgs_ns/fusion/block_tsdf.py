@@ -44,9 +44,14 @@ class BlockTSDFVolume:
     """
 
     def __init__(self, voxel_size: float, sdf_trunc: float, feature_dim: int, device: torch.device,
-                 block_size: int = 8) -> None:
+                 block_size: int = 8, class_channels: int = 0) -> None:
+        """class_channels: the last that many of the `feature_dim` channels are class probabilities (the
+        others colour); they are averaged like every channel, which fuses the views' class distributions."""
         if block_size < 2:
             raise ValueError(f"block_size must be at least 2, got {block_size}")
+        if not 0 <= class_channels <= feature_dim:
+            raise ValueError(f"class_channels must be in [0, feature_dim={feature_dim}], got {class_channels}")
+        self.class_channels = int(class_channels)
         self.voxel_size = float(voxel_size)
         self.sdf_trunc = float(sdf_trunc)
         self.block_size = int(block_size)

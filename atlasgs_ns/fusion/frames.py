@@ -21,12 +21,14 @@ class DepthFrame:
     rgb: float [H, W, 3] in [0, 1], or None.
     K: [3, 3] pinhole intrinsics in pixels of this image.
     viewmat: [4, 4] world->camera, OpenCV axes (x right, y down, z forward).
+    semantics: float [H, W, C] per-pixel class probabilities (fused alongside colour), or None.
     """
 
     depth: np.ndarray
     K: np.ndarray
     viewmat: np.ndarray
     rgb: Optional[np.ndarray] = None
+    semantics: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         self.depth = np.asarray(self.depth, dtype=np.float32)
@@ -46,6 +48,11 @@ class DepthFrame:
                 raise ValueError(
                     f"DepthFrame.rgb must be [H, W, 3] = {self.depth.shape + (3,)}, got {self.rgb.shape}"
                 )
+        if self.semantics is not None:
+            self.semantics = np.asarray(self.semantics, dtype=np.float32)
+            if self.semantics.ndim != 3 or self.semantics.shape[:2] != self.depth.shape:
+                raise ValueError(f"DepthFrame.semantics must be [H, W, C] with [H, W] = {self.depth.shape}, "
+                                 f"got {self.semantics.shape}")
 
     @property
     def height(self) -> int:

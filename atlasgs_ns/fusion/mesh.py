@@ -14,11 +14,14 @@ class TriangleMesh:
 
     vertices: float [V, 3]; faces: int [F, 3] indices into vertices;
     vertex_colors: float [V, 3] in [0, 1], or None.
+    vertex_probs: float [V, C] class probabilities per vertex (rows sum to 1; classes of
+    `data.contract.CLASS_NAMES`), or None.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     vertex_colors: Optional[np.ndarray] = None
+    vertex_probs: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         self.vertices = np.asarray(self.vertices, dtype=np.float64).reshape(-1, 3)
@@ -29,6 +32,10 @@ class TriangleMesh:
                 raise ValueError(
                     f"vertex_colors has {len(self.vertex_colors)} rows for {len(self.vertices)} vertices"
                 )
+        if self.vertex_probs is not None:
+            self.vertex_probs = np.asarray(self.vertex_probs, dtype=np.float64)
+            if self.vertex_probs.ndim != 2 or len(self.vertex_probs) != len(self.vertices):
+                raise ValueError(f"vertex_probs has shape {self.vertex_probs.shape} for {len(self.vertices)} vertices")
         if len(self.faces) and (self.faces.min() < 0 or self.faces.max() >= len(self.vertices)):
             raise ValueError(
                 f"faces index vertices outside [0, {len(self.vertices)}): "
@@ -59,12 +66,18 @@ class TriangleMesh:
         norm = np.linalg.norm(n, axis=1, keepdims=True)
         return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
 
+    @property
+    def vertex_labels(self) -> Optional[np.ndarray]:
+        """int [V] most probable class per vertex, or None without vertex_probs."""
+        return None if self.vertex_probs is None else self.vertex_probs.argmax(axis=1)
+
     def surface_area(self) -> float:
         return float(self.face_areas().sum())
 
     def select_faces(self, keep: np.ndarray) -> "TriangleMesh":
         """Mesh with only the faces where keep [F] (bool) is True, unused vertices dropped."""
-        return TriangleMesh(self.vertices, self.faces[np.asarray(keep, dtype=bool)], self.vertex_colors).compact()
+        return TriangleMesh(self.vertices, self.faces[np.asarray(keep, dtype=bool)], self.vertex_colors,
+                            self.vertex_probs).compact()
 
     def compact(self) -> "TriangleMesh":
         """Drop vertices that no face references and re-index the faces."""
@@ -72,21 +85,34 @@ class TriangleMesh:
         used[self.faces.reshape(-1)] = True
         remap = np.cumsum(used) - 1
         colors = None if self.vertex_colors is None else self.vertex_colors[used]
-        return TriangleMesh(self.vertices[used], remap[self.faces], colors)
+        probs = None if self.vertex_probs is None else self.vertex_probs[used]
+        return TriangleMesh(self.vertices[used], remap[self.faces], colors, probs)
 
     def translated(self, offset: np.ndarray) -> "TriangleMesh":
-        return TriangleMesh(self.vertices + np.asarray(offset, dtype=np.float64), self.faces.copy(), self.vertex_colors)
+        return TriangleMesh(self.vertices + np.asarray(offset, dtype=np.float64), self.faces.copy(), self.vertex_colors,
+                            self.vertex_probs)
+
+
+def normalise_probs(values: np.ndarray) -> np.ndarray:
+    """float [V, C] rows clipped at 0 and scaled to sum 1 (rows summing to 0 become uniform)."""
+    values = np.clip(np.asarray(values, dtype=np.float64), 0.0, None)
+    total = values.sum(axis=1, keepdims=True)
+    uniform = np.full_like(values, 1.0 / max(values.shape[1], 1))
+    return np.divide(values, total, out=uniform, where=total > 0)
 
 
 def concatenate_meshes(meshes: list[TriangleMesh]) -> TriangleMesh:
-    """One mesh holding all faces of `meshes`; colours are kept only if every mesh has them."""
+    """One mesh holding all faces of `meshes`; colours (class probabilities) are kept only if every mesh has them."""
     offsets = np.cumsum([0] + [m.num_vertices for m in meshes[:-1]])
     vertices = np.concatenate([m.vertices for m in meshes], axis=0)
     faces = np.concatenate([m.faces + o for m, o in zip(meshes, offsets)], axis=0)
     colors = None
     if all(m.vertex_colors is not None for m in meshes):
         colors = np.concatenate([m.vertex_colors for m in meshes], axis=0)
-    return TriangleMesh(vertices, faces, colors)
+    probs = None
+    if all(m.vertex_probs is not None for m in meshes):
+        probs = np.concatenate([m.vertex_probs for m in meshes], axis=0)
+    return TriangleMesh(vertices, faces, colors, probs)
 
 
 def sample_surface_points(mesh: TriangleMesh, n_points: int, seed: int = 0) -> np.ndarray:

@@ -4,7 +4,8 @@ open3d rounds projections to the nearest pixel (pixel centres at integer coordin
 frames follow the COLMAP/nerfstudio convention (centres at +0.5), so cx and cy are shifted by -0.5.
 open3d 0.20.0's legacy volume returns empty meshes from valid input (`TSDF_BROKEN_OPEN3D`): the package's
 requirements exclude it, backend 'auto' passes it over, and an empty result from non-empty input raises
-instead of passing silently.
+instead of passing silently. Class probabilities (frames with semantics) are fused at the extracted
+vertices by the volume's own observation rule (`vertex_features.py`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from tqdm.auto import tqdm
 
 from atlasgs_ns.fusion.frames import DepthFrame
 from atlasgs_ns.fusion.mesh import TriangleMesh
+from atlasgs_ns.fusion.vertex_features import fuse_vertex_semantics
 
 
 TSDF_BROKEN_OPEN3D = frozenset({"0.20.0"})
@@ -90,4 +92,8 @@ def fuse_tsdf_open3d(
             "pixels; open3d 0.20.0's legacy TSDF is known to do this (use open3d 0.19.0 or backend='torch')"
         )
     colors = np.asarray(o3d_mesh.vertex_colors, dtype=np.float64) if with_color and len(vertices) else None
-    return TriangleMesh(vertices, faces, colors).compact()
+    mesh = TriangleMesh(vertices, faces, colors).compact()
+    if all(f.semantics is not None for f in frames):  # open3d's volume has no channels for them
+        probs = fuse_vertex_semantics(mesh.vertices, frames, sdf_trunc, depth_trunc)
+        mesh = TriangleMesh(mesh.vertices, mesh.faces, mesh.vertex_colors, probs)
+    return mesh

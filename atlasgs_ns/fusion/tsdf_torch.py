@@ -20,7 +20,7 @@ from atlasgs_ns.fusion.block_index import unpack_keys
 from atlasgs_ns.fusion.block_mesh import extract_block_mesh
 from atlasgs_ns.fusion.block_tsdf import BlockTSDFVolume, block_bytes
 from atlasgs_ns.fusion.frames import DepthFrame
-from atlasgs_ns.fusion.mesh import TriangleMesh
+from atlasgs_ns.fusion.mesh import TriangleMesh, normalise_probs
 from atlasgs_ns.fusion.postprocess import parse_crop_box
 
 logger = logging.getLogger(__name__)
@@ -131,18 +131,19 @@ def build_block_volume(
     block_size: int = 8,
 ) -> BlockTSDFVolume:
     """Allocate the blocks of the truncation band of all frames, then integrate every frame (colour as a
-    3-channel feature when every frame has rgb).
+    3-channel feature when every frame has rgb, then the C class probabilities when every frame has semantics).
 
     Raises ValueError, before integrating anything, when the band needs more than `max_blocks` voxel
     blocks (default: what fits in half the free device and host memory, `default_max_blocks`).
     """
     dev = resolve_device(device)
     with_color = all(f.rgb is not None for f in frames)
-    feature_dim = 3 if with_color else 0
+    num_classes = semantic_channels(frames)
+    feature_dim = (3 if with_color else 0) + num_classes
     limit_source = "given"
     if max_blocks is None:
         max_blocks, limit_source = default_max_blocks(dev, feature_dim, block_size), "half the free memory"
-    volume = BlockTSDFVolume(voxel_size, sdf_trunc, feature_dim, dev, block_size)
+    volume = BlockTSDFVolume(voxel_size, sdf_trunc, feature_dim, dev, block_size, class_channels=num_classes)
     keys = _band_keys(volume, frames, depth_trunc, crop_box, progress)
     n = len(keys)
     if n > max_blocks:
@@ -156,16 +157,33 @@ def build_block_volume(
     volume.allocate(keys)
     del keys
     for frame in tqdm(frames, desc=f"TSDF fusion (torch, {dev.type})", disable=not progress, leave=False):
-        rgb = None if not with_color else torch.from_numpy(np.ascontiguousarray(frame.rgb))
-        volume.integrate(frame, depth_trunc, rgb)
+        parts = ([frame.rgb] if with_color else []) + ([frame.semantics] if num_classes else [])
+        features = torch.from_numpy(np.ascontiguousarray(np.concatenate(parts, axis=2))) if parts else None
+        volume.integrate(frame, depth_trunc, features)
     return volume
 
 
+def semantic_channels(frames: Sequence[DepthFrame]) -> int:
+    """C when every frame carries [H, W, C] class probabilities (same C), else 0."""
+    if not frames or any(f.semantics is None for f in frames):
+        return 0
+    counts = {int(f.semantics.shape[2]) for f in frames}
+    if len(counts) != 1:
+        raise ValueError(f"frames carry different numbers of semantic classes: {sorted(counts)}")
+    return counts.pop()
+
+
 def volume_mesh(volume: BlockTSDFVolume) -> TriangleMesh:
-    """The volume's zero level set as a mesh; the first three feature channels become vertex colours."""
+    """The volume's zero level set as a mesh; the colour feature channels become vertex colours and the
+    class channels (renormalised) vertex class probabilities."""
     verts, faces, features = extract_block_mesh(volume)
-    colors = None if features is None else np.clip(features[:, :3], 0.0, 1.0)
-    return TriangleMesh(verts, faces, colors)
+    n_class = volume.class_channels
+    n_color = volume.feature_dim - n_class
+    colors = None if features is None or n_color == 0 else np.clip(features[:, :n_color], 0.0, 1.0)
+    probs = None
+    if features is not None and n_class:
+        probs = normalise_probs(features[:, n_color:n_color + n_class])
+    return TriangleMesh(verts, faces, colors, probs)
 
 
 def fuse_tsdf_torch(
