@@ -20,3 +20,23 @@ def current_umask() -> int:
 def use_umask(path: Path, directory: bool = False) -> None:
     """Sets `path`'s mode to what creating it normally would have: (0777 or 0666) & ~umask."""
     os.chmod(path, (0o777 if directory else 0o666) & ~current_umask())
+
+
+def replace_atomically(path: Path, data: bytes) -> Path:
+    """Writes `data` to a temporary file next to `path` (plain-open() mode) and renames it onto `path`, so a
+    reader never sees a partial file and an interrupted write leaves the old one."""
+    import tempfile
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        use_umask(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path

@@ -201,6 +201,30 @@ def test_export_of_a_garbage_config_is_one_line_without_traceback(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+def test_python_m_export_takes_boolean_values_as_ns_export_does(tmp_path):
+    """`python -m atlasgs_ns.export` parses `--exclude-background False` like `ns-export atlasgs-mesh` (a value, not
+    a bare flag): the command gets past parsing and fails on the missing config, naming it."""
+    missing = tmp_path / "missing.yml"
+    result = _run([sys.executable, "-m", "atlasgs_ns.export", "--load-config", str(missing), "--output-dir",
+                   str(tmp_path / "out"), "--exclude-background", "False", "--semantic-mesh", "False"])
+    assert result.returncode == 2 and "Unrecognized arguments" not in result.stderr + result.stdout, result.stderr
+    assert str(missing) in result.stderr and not (tmp_path / "out").exists()
+
+
+def test_the_benchmarks_export_command_parses(tmp_path):
+    """The export command line the benchmarks run (compare_methods.export_args) is one the exporter accepts."""
+    import tyro
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from compare_methods import export_args
+
+    from atlasgs_ns.export.mesh_export import ExportAtlasGSMesh
+
+    parsed = tyro.cli(tyro.conf.FlagConversionOff[ExportAtlasGSMesh],
+                      args=export_args(tmp_path / "config.yml", tmp_path / "mesh", None, "torch"))
+    assert parsed.overwrite is True and parsed.backend == "torch" and parsed.voxel_size is None
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     from scene_factory import write_tiny_scene
@@ -251,6 +275,17 @@ def test_export_through_the_real_executable_writes_a_metric_mesh(tiny_run):
     assert near_surface.mean() > 0.6, near_surface.mean()
     info = json.loads((out / "export.json").read_text())
     assert info["faces"] == mesh.num_faces and info["views"] == 6
+    # an atlasgs run: fused class probabilities on every vertex, and the structured outputs where the run's
+    # plane indicators hold a gravity (the export says which files it wrote)
+    assert info["semantic"] and mesh.vertex_probs is not None and mesh.vertex_probs.shape == (mesh.num_vertices, 4)
+    assert np.allclose(mesh.vertex_probs.sum(1), 1.0, atol=1e-5)
+    assert (mesh.vertex_labels == 1).mean() > 0.2  # most of the tiny room is wall
+    from atlasgs_ns.structure_export.structure import read_structure
+
+    for name in info["structure_files"]:
+        assert Path(name).is_file()
+    if (out / "structure.json").exists():
+        assert read_structure(out / "structure.json")["gravity"][2] > 0.99  # the tiny room is upright
     # the automatic scene box (rendered depth + 0.5 m) holds every vertex and is about the room's size
     lo, hi = np.array(info["crop_box"][0]), np.array(info["crop_box"][1])
     assert np.all(v >= lo - 1e-6) and np.all(v <= hi + 1e-6)
@@ -261,11 +296,54 @@ def test_export_through_the_real_executable_writes_a_metric_mesh(tiny_run):
     assert read_mesh(out / "mesh.ply").num_faces == mesh.num_faces
 
 
+def test_export_defaults_follow_the_scene_and_are_recorded(tiny_run, tmp_path, capsys):
+    """In-process export with no --voxel-size / --depth-trunc: a 4 m room keeps 1 cm voxels, the truncation
+    follows its rendered depth, both are printed and written to export.json; a bad value fails before rendering."""
+    _, config_path, _ = tiny_run
+    from atlasgs_ns.export.mesh_export import ExportAtlasGSMesh
+
+    out = tmp_path / "auto"
+    ExportAtlasGSMesh(load_config=config_path, output_dir=out, backend="open3d").main()
+    info = json.loads((out / "export.json").read_text())
+    assert info["voxel_size"] == pytest.approx(0.01)
+    assert 2.0 < info["depth_trunc"] < 8.0  # the tiny room's rendered depth, not the old 8 m constant
+    assert info["settings_source"]["voxel_size"].startswith("scene side")
+    assert info["background_excluded"]["percent"] < 5.0  # a closed room: almost nothing outside its SfM box
+    printed = capsys.readouterr().out
+    assert "voxel_size: 0.01" in printed and "depth_trunc:" in printed and "Background:" in printed
+    with pytest.raises(SystemExit) as exc:
+        ExportAtlasGSMesh(load_config=config_path, output_dir=tmp_path / "bad", voxel_size=-0.1).main()
+    assert exc.value.code != 0
+    assert "--voxel-size must be positive, got -0.1" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
+def test_sky_rule_reads_the_runs_sfm_and_prior_points(tiny_run, tmp_path):
+    """The sky rule's support comes from the run's typed scene metadata: the SfM points in the original frame
+    and the depth-prior points (the run's seeds); with --exclude-sky both are used and recorded."""
+    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract import find_sparse_dir
+    from atlasgs_ns.export.mesh_export import ExportAtlasGSMesh
+    from atlasgs_ns.export.render_views import prior_points_original, sfm_points_original
+
+    root, config_path, trainer = tiny_run
+    sfm = sfm_points_original(trainer.pipeline)
+    colmap = read_colmap_model(find_sparse_dir(trainer.config.pipeline.datamanager.data)).points_xyz
+    assert sfm.shape == colmap.shape and np.allclose(np.sort(sfm, 0), np.sort(colmap, 0), atol=1e-5)
+    priors = prior_points_original(trainer.pipeline)
+    assert priors is not None and priors.shape[1] == 3 and len(priors) > 10
+    out = tmp_path / "sky"
+    ExportAtlasGSMesh(load_config=config_path, output_dir=out, backend="open3d", exclude_sky=True,
+                      semantic_mesh=False).main()
+    sky = json.loads((out / "export.json").read_text())["sky_excluded"]
+    assert sky["depth_priors"] is True and sky["support_points"] > len(sfm)
+
+
 def test_semantic_iou_of_a_trained_run(tiny_run, tmp_path):
     root, config_path, trainer = tiny_run
     from atlasgs_ns.eval.semantic_iou import EvalSemanticsArgs, evaluate_run, main
 
-    scene = trainer.pipeline.datamanager.train_dataparser_outputs.metadata["scene_dir"]
+    scene = trainer.pipeline.datamanager.train_dataparser_outputs.metadata["atlasgs_scene"].scene_dir
     gt = scene / "gt" / "semantics"
     gt.mkdir(parents=True, exist_ok=True)
     for f in (scene / "semantics").iterdir():  # the tiny scene's labels are exact, so they are the truth

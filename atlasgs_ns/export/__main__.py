@@ -7,7 +7,8 @@ from atlasgs_ns.export.mesh_export import ExportAtlasGSMesh
 
 
 def entrypoint() -> None:
-    tyro.cli(ExportAtlasGSMesh).main()
+    # boolean options take a value (`--semantic-mesh False`), as under ns-export
+    tyro.cli(tyro.conf.FlagConversionOff[ExportAtlasGSMesh]).main()
 
 
 if __name__ == "__main__":

@@ -3,17 +3,30 @@
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional, Tuple
+from typing import Dict, List, Literal, Optional, Tuple
 
+import numpy as np
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from scipy.spatial import cKDTree
 
+from atlasgs_ns.data.contract import CLASS_NAMES
 from atlasgs_ns.export.run_config import RunConfigError, read_run_config
+from atlasgs_ns.export.scene_defaults import (CELLS_ACROSS, DEPTH_MARGIN, DEPTH_PERCENTILE, MIN_VOXEL_M,
+                                              default_depth_trunc, default_voxel_size, exclude_outside_box,
+                                              exclude_unsupported, pixel_footprint, sfm_scene_box, support_radius)
+from atlasgs_ns.file_modes import replace_atomically
+from atlasgs_ns.fusion.frames import DepthFrame
 from atlasgs_ns.fusion.fuse import fuse_tsdf
 from atlasgs_ns.fusion.mesh_io import write_mesh
 from atlasgs_ns.fusion.tsdf_torch import robust_depth_box
+from atlasgs_ns.structure_export.planes import FitConfig
+from atlasgs_ns.structure_export.structure import StructureError
+
+
+class ExportSettingsError(ValueError):
+    """A bad export option, or rendered views that leave nothing to fuse."""
 
 
 @dataclass
@@ -28,12 +41,26 @@ class ExportAtlasGSMesh:
     """Path to the run's config.yml."""
     output_dir: Path
     """Folder for mesh.ply and export.json (created; existing files are never overwritten unless --overwrite)."""
-    voxel_size: float = 0.01
-    """TSDF voxel size in scene units (metres)."""
+    voxel_size: Optional[float] = None
+    """TSDF voxel size in scene units (metres). Default: follows the scene, the finer of (largest side of the
+    rendered scene box / 1024) and (half a pixel's footprint at the median rendered depth), at least 1 cm
+    (a room: 1 cm; a city block: a few cm). The value used is printed and written to export.json."""
     sdf_trunc: Optional[float] = None
     """Truncation distance in scene units; default 5 voxels."""
-    depth_trunc: float = 8.0
-    """Depth beyond this distance (scene units) is ignored."""
+    depth_trunc: Optional[float] = None
+    """Depth beyond this distance (scene units) is ignored. Default: 1.1 x the 99.9th percentile of the
+    rendered depth of the training views (after --exclude-background); printed and written to export.json."""
+    exclude_background: bool = True
+    """Do not fuse pixels whose rendered point lies outside the box of the SfM points and cameras, grown by
+    max(0.5, 5 % of its largest side) per side: the sky has no SfM points, so what the model paints it with
+    (and far floaters) stays out of the TSDF. Needs the atlasgs-data parser's SfM points (else skipped)."""
+    exclude_sky: Optional[bool] = None
+    """Do not fuse pixels whose rendered point is farther than one support cell (largest side of the SfM box / 64)
+    from every SfM point and depth-prior point aligned to them: the surfels that paint the sky float inside the
+    box, where neither input puts a surface. Default: on for urban scenes (scene.json "kind"), off indoors."""
+    sky_radius: Optional[float] = None
+    """Distance (scene units) from the SfM and depth-prior points beyond which --exclude-sky drops a pixel.
+    Default: one support cell (largest side of the SfM box / 64; 0.64 m on urban-small: BENCHMARKS.md, "City blocks")."""
     depth_output: Literal["auto", "depth", "depth_median"] = "auto"
     """Which rendered depth to fuse: 'auto' takes the median depth where the model renders one (atlasgs;
     less pulled towards faint surfels in front than the blended depth) and 'depth' otherwise (splatfacto)."""
@@ -55,13 +82,25 @@ class ExportAtlasGSMesh:
     the host with colour)."""
     downscale: int = 1
     """Render the views at 1/downscale resolution."""
+    semantic_mesh: bool = True
+    """atlasgs runs: fuse the rendered class probabilities in the TSDF alongside colour (PLY vertex properties
+    `label` and `prob_<class>`, plus mesh_semantic.ply coloured by class) and write structure.json and
+    floorplan.svg/png. Runs without semantics (splatfacto) export a plain mesh either way."""
+    snap_to_planes: bool = False
+    """Project the vertices within --snap-tolerance of a fitted wall, floor or ceiling plane onto it
+    (needs the semantic mesh; the report is in structure.json, 'snapping')."""
+    snap_tolerance: float = 0.02
+    """Largest distance (scene units) a vertex is moved by --snap-to-planes."""
+    wall_fit_distance: float = 0.03
+    """RANSAC inlier distance (scene units) of the wall, floor and ceiling plane fits of structure.json."""
     overwrite: bool = False
 
     def main(self) -> None:
         from atlasgs_ns.data.contract import SceneDataError
         from atlasgs_ns.user_errors import exit_on_user_error
 
-        with exit_on_user_error("ns-export atlasgs-mesh", (RunConfigError, SceneDataError, FileExistsError)):
+        with exit_on_user_error("ns-export atlasgs-mesh", (RunConfigError, SceneDataError, FileExistsError,
+                                                           StructureError, ExportSettingsError)):
             self.export()
 
     def export(self) -> None:
@@ -69,15 +108,30 @@ class ExportAtlasGSMesh:
         from nerfstudio.utils.rich_utils import CONSOLE
 
         from atlasgs_ns.export.render_views import render_depth_frames
+        from atlasgs_ns.structure_export import export_step
 
+        check_positive(voxel_size=self.voxel_size, depth_trunc=self.depth_trunc, sdf_trunc=self.sdf_trunc,
+                       sky_radius=self.sky_radius)
         mesh_path = self.output_dir / "mesh.ply"
-        if mesh_path.exists() and not self.overwrite:
-            raise FileExistsError(f"{mesh_path}: exists; pass --overwrite to replace it")
+        outputs = [mesh_path] + ([self.output_dir / f for f in export_step.STRUCTURE_FILES] if self.semantic_mesh else [])
+        for path in outputs:
+            if path.exists() and not self.overwrite:
+                raise FileExistsError(f"{path}: exists; pass --overwrite to replace it")
+        if self.snap_to_planes and not self.semantic_mesh:
+            raise StructureError("--snap-to-planes needs the semantic mesh's fitted planes; drop --semantic-mesh False")
         read_run_config(self.load_config)  # a clear error naming the file, before nerfstudio's YAML traceback
         from atlasgs_ns.bench.offline import make_lpips_lazy
 
         make_lpips_lazy()  # splatfacto builds LPIPS (a download) on load; exporting never uses it
         _, pipeline, _, _ = eval_setup(self.load_config, test_mode="inference")
+        planes = export_step.learned_planes(pipeline) if self.semantic_mesh else None
+        if self.semantic_mesh and planes is None:
+            if self.snap_to_planes:
+                raise StructureError(f"{self.load_config}: this run's model ({type(pipeline.model).__name__}) has no "
+                                     "semantics or plane indicators, so --snap-to-planes cannot be used")
+            CONSOLE.print(f"{type(pipeline.model).__name__} renders no semantics: writing a plain mesh "
+                          "(no labels, structure.json or floor plan)")
+        with_semantics = planes is not None
         columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                    TimeRemainingColumn())
         with Progress(*columns, console=CONSOLE) as bar:
@@ -90,26 +144,133 @@ class ExportAtlasGSMesh:
                     bar.advance(task)
 
             frames = list(render_depth_frames(pipeline, self.depth_output, self.min_accumulation,
-                                              self.downscale, progress=tick))
+                                              self.downscale, progress=tick, semantics=with_semantics))
+        background = sky = None
+        kind = self._scene_kind(pipeline)
+        if self.exclude_background or self.exclude_sky or (self.exclude_sky is None and kind == "urban"):
+            frames, background, sky = self._exclude_background(
+                pipeline, frames, outside_box=self.exclude_background,
+                unsupported=self.exclude_sky if self.exclude_sky is not None else kind == "urban",
+                radius=self.sky_radius)
+        settings = resolve_fusion_settings(frames, self.voxel_size, self.depth_trunc)
+        for name, (value, source) in settings.items():
+            CONSOLE.print(f"{name}: {value:.4g} ({source})")
+        depth_trunc, voxel_size = settings["depth_trunc"][0], settings["voxel_size"][0]
         crop = None if self.crop_box is None else (tuple(self.crop_box[:3]), tuple(self.crop_box[3:]))
         if crop is None and self.scene_box_margin >= 0:
-            box = robust_depth_box(frames, self.depth_trunc, self.scene_box_margin)
+            box = robust_depth_box(frames, depth_trunc, self.scene_box_margin)
             if box is not None:
                 crop = (tuple(float(v) for v in box[0]), tuple(float(v) for v in box[1]))
                 CONSOLE.print(f"Scene box of the rendered depth (+{self.scene_box_margin} per side): "
                               f"{[round(v, 3) for v in crop[0]]} .. {[round(v, 3) for v in crop[1]]}")
-        CONSOLE.print(f"Fusing {len(frames)} views (voxel {self.voxel_size}, backend {self.backend})")
-        mesh = fuse_tsdf(frames, voxel_size=self.voxel_size, sdf_trunc=self.sdf_trunc, depth_trunc=self.depth_trunc,
+        CONSOLE.print(f"Fusing {len(frames)} views (voxel {voxel_size:.4g}, backend {self.backend})")
+        mesh = fuse_tsdf(frames, voxel_size=voxel_size, sdf_trunc=self.sdf_trunc, depth_trunc=depth_trunc,
                          backend=self.backend, crop_box=crop, min_cluster_triangles=self.min_cluster_triangles,
                          progress=True, max_blocks=self.max_blocks)
         if mesh.is_empty():
             raise RuntimeError("TSDF fusion produced an empty mesh: check --depth-trunc, --voxel-size and the run")
-        write_mesh(mesh_path, mesh, overwrite=self.overwrite)
+        structure_files = []
+        if with_semantics:
+            mesh, structure_files = export_step.structure_step(
+                mesh, frames, planes, self.output_dir, self.overwrite,
+                self.snap_tolerance if self.snap_to_planes else None, FitConfig(distance=self.wall_fit_distance),
+                {"config": str(self.load_config), "mesh": mesh_path.name}, CONSOLE.print)
+        write_mesh(mesh_path, mesh, overwrite=self.overwrite, class_names=CLASS_NAMES if with_semantics else None)
         info = {"mesh": str(mesh_path), "vertices": mesh.num_vertices, "faces": mesh.num_faces,
-                "views": len(frames), "voxel_size": self.voxel_size, "depth_output": self.depth_output,
+                "semantic": with_semantics, "structure_files": structure_files, "snapped": bool(self.snap_to_planes),
+                "views": len(frames), "voxel_size": voxel_size, "depth_trunc": depth_trunc,
+                "settings_source": {k: v[1] for k, v in settings.items()}, "background_excluded": background,
+                "sky_excluded": sky, "scene_kind": kind,
+                "depth_output": self.depth_output,
                 "crop_box": None if crop is None else [list(crop[0]), list(crop[1])],
                 "config": str(self.load_config), "frame": "original COLMAP (sparse/0) world frame"}
-        tmp = self.output_dir / ".export.json.tmp"
-        tmp.write_text(json.dumps(info, indent=2))
-        os.replace(tmp, self.output_dir / "export.json")
+        replace_atomically(self.output_dir / "export.json", json.dumps(info, indent=2).encode("utf-8"))
         CONSOLE.print(f"[bold green]Wrote {mesh_path} ({mesh.num_faces} faces)")
+
+    @staticmethod
+    def _scene_kind(pipeline) -> str:
+        """The kind the model trained with (atlasgs); else scene.json's, through the atlasgs-data parser's
+        metadata (splatfacto); else indoor."""
+        from atlasgs_ns.data.scene_metadata import SCENE_METADATA_KEY
+
+        kind = getattr(pipeline.model, "scene_kind", None)
+        if kind is None:
+            scene = pipeline.datamanager.train_dataparser_outputs.metadata.get(SCENE_METADATA_KEY)
+            kind = getattr(scene, "scene_kind", None)
+        return kind or "indoor"
+
+    @staticmethod
+    def _exclude_background(pipeline, frames: List[DepthFrame], outside_box: bool, unsupported: bool,
+                            radius: Optional[float] = None) -> Tuple[List[DepthFrame], Optional[dict], Optional[dict]]:
+        """Frames without the pixels outside the SfM scene box (`outside_box`) and without those far from the
+        inputs' surface (`unsupported`), and what each removed (None: not applied or no SfM points)."""
+        from nerfstudio.utils.rich_utils import CONSOLE
+
+        from atlasgs_ns.export.render_views import prior_points_original, sfm_points_original
+
+        points = sfm_points_original(pipeline)
+        if points is None:
+            CONSOLE.print("No SfM points in the run's dataparser outputs: background and sky exclusion skipped")
+            return frames, None, None
+        box = sfm_scene_box(points, np.stack([f.camera_center() for f in frames]))
+        background = sky = None
+        if outside_box:
+            frames, background = _exclude_all(frames, lambda f: exclude_outside_box(f, box))
+            CONSOLE.print(f"Background: {background['pixels']} rendered pixels ({background['percent']:.1f} %) lie "
+                          f"outside the SfM scene box {[round(v, 2) for v in box.lo]} .. "
+                          f"{[round(v, 2) for v in box.hi]}; not fused")
+            background["box"] = [box.lo.tolist(), box.hi.tolist()]
+        if unsupported:
+            priors = prior_points_original(pipeline)
+            support = points if priors is None else np.concatenate([points, priors[box.contains(priors)]])
+            radius = support_radius(box) if radius is None else float(radius)
+            tree = cKDTree(support)
+            frames, sky = _exclude_all(frames, lambda f: exclude_unsupported(f, tree, radius))
+            CONSOLE.print(f"Sky: {sky['pixels']} rendered pixels ({sky['percent']:.1f} %) lie farther than "
+                          f"{radius:.3g} from all {len(support)} SfM and depth-prior points; not fused")
+            sky.update({"radius": radius, "support_points": int(len(support)), "depth_priors": priors is not None})
+        return frames, background, sky
+
+
+def _exclude_all(frames: List[DepthFrame], exclude) -> Tuple[List[DepthFrame], dict]:
+    """`exclude` (frame -> (frame, removed pixels)) over all frames; the share is of the valid pixels before."""
+    valid = sum(int((f.clean_depth(np.inf) > 0).sum()) for f in frames)
+    kept, removed = [], 0
+    for frame in frames:
+        frame, count = exclude(frame)
+        kept.append(frame)
+        removed += count
+    return kept, {"pixels": removed, "percent": round(100.0 * removed / max(valid, 1), 2)}
+
+
+def check_positive(**options: Optional[float]) -> None:
+    """ExportSettingsError naming the first option that is set and not a positive number."""
+    for name, value in options.items():
+        if value is not None and not value > 0:
+            raise ExportSettingsError(f"--{name.replace('_', '-')} must be positive, got {value}")
+
+
+def resolve_fusion_settings(frames: List[DepthFrame], voxel_size: Optional[float],
+                            depth_trunc: Optional[float]) -> Dict[str, Tuple[float, str]]:
+    """{"depth_trunc": (value, source), "voxel_size": (value, source)}: explicit values win, else the
+    scene-following defaults of atlasgs_ns.export.scene_defaults. Raises ExportSettingsError for non-positive
+    values or frames without valid depth."""
+    check_positive(voxel_size=voxel_size, depth_trunc=depth_trunc)
+    if not any((f.clean_depth(np.inf) > 0).any() for f in frames):
+        raise ExportSettingsError("no rendered pixel has a valid depth (accumulation below --min-accumulation "
+                                  "everywhere, or all background): nothing to fuse; is the run trained?")
+    if depth_trunc is not None:
+        trunc = (float(depth_trunc), "--depth-trunc")
+    else:
+        trunc = (default_depth_trunc(frames), f"{DEPTH_MARGIN} x the {DEPTH_PERCENTILE}th percentile of the rendered depth")
+    if voxel_size is not None:
+        voxel = (float(voxel_size), "--voxel-size")
+    else:
+        extent = robust_depth_box(frames, trunc[0], 0.0)
+        if extent is None:
+            raise ExportSettingsError(f"no rendered depth is within --depth-trunc {trunc[0]}: nothing to fuse")
+        side = float(np.max(extent[1] - extent[0]))
+        voxel = (default_voxel_size(frames, side),
+                 f"scene side {side:.3g} / {CELLS_ACROSS}, half pixel footprint {pixel_footprint(frames):.3g}, "
+                 f"at least {MIN_VOXEL_M}")
+    return {"depth_trunc": trunc, "voxel_size": voxel}

@@ -1,20 +1,20 @@
 """PLY triangle-mesh reading and atomic writing, numpy only (the GPU machine has no open3d/plyfile).
 
 Reads ascii, binary_little_endian and binary_big_endian PLY with a `vertex` element (x, y, z and
-optionally red/green/blue as uchar or float) and an optional `face` element with a list property
-`vertex_indices` or `vertex_index`; polygons are fan-triangulated. Writes binary little-endian PLY.
+optionally red/green/blue as uchar or float, and class probabilities as float properties `prob_<class>`)
+and an optional `face` element with a list property `vertex_indices` or `vertex_index`; polygons are
+fan-triangulated. Writes binary little-endian PLY; a mesh with class probabilities gets `uchar label`
+(most probable class) and one `float prob_<class>` per class.
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
-from typing import Union
+from typing import Optional, Sequence, Union
 
 import numpy as np
 
-from atlasgs_ns.file_modes import use_umask
+from atlasgs_ns.file_modes import replace_atomically
 from atlasgs_ns.fusion.mesh import TriangleMesh
 
 PathLike = Union[str, Path]
@@ -183,6 +183,8 @@ def read_mesh(path: PathLike) -> TriangleMesh:
         colors = np.stack([c.astype(np.float64) for c in cols], axis=1)
         if np.issubdtype(cols[0].dtype, np.integer) or colors.max(initial=0.0) > 1.0:
             colors = colors / 255.0
+    prob_keys = [p[1] for el in elements if el["name"] == "vertex" for p in el["props"] if p[1].startswith("prob_")]
+    probs = np.stack([np.asarray(vert[k], dtype=np.float64) for k in prob_keys], axis=1) if prob_keys else None
     faces = np.zeros((0, 3), dtype=np.int64)
     if "face" in data:
         face = data["face"]
@@ -197,13 +199,24 @@ def read_mesh(path: PathLike) -> TriangleMesh:
     if not np.all(np.isfinite(vertices)):
         raise MeshFileError(f"{path}: mesh has non-finite vertex coordinates")
     try:
-        return TriangleMesh(vertices, faces, colors)
+        return TriangleMesh(vertices, faces, colors, probs)
     except ValueError as exc:
         raise MeshFileError(f"{path}: {exc}") from exc
 
 
-def write_mesh(path: PathLike, mesh: TriangleMesh, overwrite: bool = False) -> Path:
-    """Write `mesh` as binary little-endian PLY (float32 xyz, uchar rgb, int32 faces) atomically.
+def ply_class_properties(num_classes: int, class_names: Optional[Sequence[str]] = None) -> list[str]:
+    """Names of the per-class probability properties: prob_<name> (prob_<index> without names)."""
+    if class_names is None:
+        return [f"prob_{c}" for c in range(num_classes)]
+    if len(class_names) != num_classes:
+        raise ValueError(f"{len(class_names)} class names for {num_classes} probability channels")
+    return [f"prob_{name}" for name in class_names]
+
+
+def write_mesh(path: PathLike, mesh: TriangleMesh, overwrite: bool = False,
+               class_names: Optional[Sequence[str]] = None) -> Path:
+    """Write `mesh` as binary little-endian PLY (float32 xyz, uchar rgb, uchar label + float32 prob_<class>
+    when the mesh has class probabilities, int32 faces) atomically.
 
     Refuses to replace an existing file unless `overwrite` is True.
     """
@@ -218,6 +231,11 @@ def write_mesh(path: PathLike, mesh: TriangleMesh, overwrite: bool = False) -> P
     if has_color:
         header += ["property uchar red", "property uchar green", "property uchar blue"]
         vfields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    prob_names = [] if mesh.vertex_probs is None else ply_class_properties(mesh.vertex_probs.shape[1], class_names)
+    if prob_names:
+        header.insert(2, "comment label = argmax of " + " ".join(prob_names))
+        header += ["property uchar label"] + [f"property float {name}" for name in prob_names]
+        vfields += [("label", "u1")] + [(name, "<f4") for name in prob_names]
     header += [f"element face {mesh.num_faces}", "property list uchar int vertex_indices", "end_header"]
     verts = np.empty(mesh.num_vertices, dtype=np.dtype(vfields))
     for i, k in enumerate("xyz"):
@@ -226,19 +244,11 @@ def write_mesh(path: PathLike, mesh: TriangleMesh, overwrite: bool = False) -> P
         rgb = np.clip(np.round(mesh.vertex_colors * 255.0), 0, 255).astype(np.uint8)
         for i, k in enumerate(("red", "green", "blue")):
             verts[k] = rgb[:, i]
+    if prob_names:
+        verts["label"] = mesh.vertex_labels.astype(np.uint8)
+        for i, name in enumerate(prob_names):
+            verts[name] = mesh.vertex_probs[:, i]
     faces = np.empty(mesh.num_faces, dtype=np.dtype([("n", "u1"), ("idx", "<i4", (3,))]))
     faces["n"] = 3
     faces["idx"] = mesh.faces
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(("\n".join(header) + "\n").encode("ascii"))
-            f.write(verts.tobytes())
-            f.write(faces.tobytes())
-        use_umask(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return replace_atomically(path, ("\n".join(header) + "\n").encode("ascii") + verts.tobytes() + faces.tobytes())

@@ -1,0 +1,292 @@
+"""`atlasgs-eval-structure --run-dir EXPORT --scene SCENE`: an export's structure.json and semantic mesh
+against the scene's ground truth (gt/planes.json, gt/mesh.ply + gt/face_labels.npy, gt/semantics/).
+
+Metrics (all in the frame and units of sparse/0):
+- gravity: angle between the exported and the true up vector (degrees).
+- floor / ceiling: signed height error (exported minus true, along the true up vector) of the exported
+  plane at the point of the true plane below (above) the mean camera centre.
+- wall directions: true directions (wall_normals) matched one-to-one to exported ones (Hungarian, on the
+  sign-free angle between their horizontal parts); errors in degrees.
+- wall segments: each true wall is matched to the exported segment with a normal within 10 deg whose
+  line passes nearest its midpoint (within 0.5 m); offset error = signed distance of the true midpoint
+  from the exported plane (positive: the exported wall lies inside the room), and the angle.
+- labels: per-class accuracy (recall) of the mesh labels, (a) in 3D: each exported face's label against
+  the label of the nearest true face (faces within 5 cm of the truth, weighted by area); (b) in the
+  views: the exported mesh ray-cast into every sparse/0 camera against gt/semantics/, beside the input
+  pseudo-labels semantics/ on the same pixels.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+from atlasgs_ns.data import contract
+from atlasgs_ns.eval.depth_render import pixel_rays_camera
+from atlasgs_ns.eval.eval_mesh import EvalInputError, find_sparse_dir, load_colmap_cameras
+from atlasgs_ns.eval.semantic_iou import ConfusionMatrix
+from atlasgs_ns.eval.structure_truth import StructureTruth, TruthError, read_structure_truth
+from atlasgs_ns.fusion.mesh import TriangleMesh
+from atlasgs_ns.fusion.mesh_io import MeshFileError, read_mesh
+from atlasgs_ns.structure_export.atomic import write_json
+from atlasgs_ns.structure_export.planes import face_probs
+from atlasgs_ns.structure_export.structure import StructureError, read_structure
+
+MATCH_ANGLE_DEG = 10.0
+MATCH_DISTANCE_M = 0.5
+LABEL_DISTANCE_M = 0.05
+
+
+@dataclass
+class EvalStructureArgs:
+    """Score an export's structure.json and semantic mesh against a scene's structure ground truth."""
+
+    run_dir: Path
+    """Export folder of ns-export atlasgs-mesh (structure.json and mesh.ply with class probabilities)."""
+    scene: Path
+    """Scene folder with gt/planes.json (and gt/mesh.ply, gt/face_labels.npy, gt/semantics/ for the labels)."""
+    output: Optional[Path] = None
+    """Write the metrics as JSON here (default RUN_DIR/eval_structure.json)."""
+    overwrite: bool = False
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray, sign_free: bool = False) -> float:
+    """Angle between two vectors in degrees (sign_free: between their lines, at most 90)."""
+    c = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return math.degrees(math.acos(min(1.0, abs(c) if sign_free else max(-1.0, c))))
+
+
+def _horizontal(v: np.ndarray, up: np.ndarray) -> np.ndarray:
+    h = np.asarray(v, dtype=np.float64) - (np.asarray(v) @ up) * up
+    return h / np.linalg.norm(h)
+
+
+def plane_height_error(g_pred: np.ndarray, value_pred: float, g_true: np.ndarray, value_true: float,
+                       centre: np.ndarray, kind: str) -> float:
+    """Signed error along g_true of the exported floor (kind 'floor': d + g.p = 0) or ceiling ('ceiling':
+    d - g.p = 0) at the true plane's point nearest `centre`."""
+    sign = 1.0 if kind == "floor" else -1.0
+    q = centre - (g_true @ centre + sign * value_true) * g_true  # the true plane: g.p = -sign * d
+    return float(-(g_pred @ q + sign * value_pred) / (g_pred @ g_true))
+
+
+def match_directions(pred: np.ndarray, true: np.ndarray, up: np.ndarray) -> List[dict]:
+    from scipy.optimize import linear_sum_assignment
+
+    if len(pred) == 0 or len(true) == 0:
+        return [{"true_index": i, "pred_index": None, "error_deg": None} for i in range(len(true))]
+    cost = np.array([[angle_deg(_horizontal(t, up), _horizontal(p, up), sign_free=True) for p in pred] for t in true])
+    rows, cols = linear_sum_assignment(cost)
+    found = {int(r): int(c) for r, c in zip(rows, cols)}
+    return [{"true_index": i, "pred_index": found.get(i), "error_deg": None if i not in found else float(cost[i, found[i]])}
+            for i in range(len(true))]
+
+
+def _point_segment_distance_2d(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    ab = b - a
+    s = np.clip((p - a) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(p - (a + s * ab)))
+
+
+def match_walls(structure: dict, truth: StructureTruth) -> List[dict]:
+    up = truth.gravity
+    segments = structure["wall_segments"]
+    out = []
+    for i, wall in enumerate(truth.walls):
+        best, best_dist = None, math.inf
+        mid = wall.midpoint
+        for k, seg in enumerate(segments):
+            n = np.asarray(seg["normal"], dtype=np.float64)
+            if angle_deg(_horizontal(n, up), _horizontal(wall.normal, up), sign_free=True) > MATCH_ANGLE_DEG:
+                continue
+            ends = np.asarray(seg["endpoints"], dtype=np.float64)
+            flat = [e - (e @ up) * up for e in (mid, ends[0], ends[1])]
+            dist = _point_segment_distance_2d(*flat)
+            if dist < best_dist and dist <= MATCH_DISTANCE_M:
+                best, best_dist = k, dist
+        row = {"true_index": i, "true_length_m": wall.length, "pred_index": best}
+        if best is not None:
+            seg = segments[best]
+            n, d = np.asarray(seg["normal"], dtype=np.float64), float(seg["offset"])
+            if n @ wall.normal < 0:
+                n, d = -n, -d
+            row.update({"offset_error_m": float(-(n @ mid + d)),  # > 0: exported wall inside the room
+                        "angle_error_deg": angle_deg(n, wall.normal), "pred_length_m": float(seg["length_m"])})
+        out.append(row)
+    return out
+
+
+def _mean_camera_centre(scene: Path) -> np.ndarray:
+    cams = load_colmap_cameras(find_sparse_dir(scene))
+    return np.mean([-c.viewmat[:3, :3].T @ c.viewmat[:3, 3] for c in cams], axis=0)
+
+
+def _per_class(matrix: np.ndarray) -> Dict[str, float]:
+    """Per-class accuracy (recall, %) and the overall accuracy from a confusion matrix [truth, predicted]."""
+    out = {}
+    for c, name in enumerate(contract.CLASS_NAMES):
+        total = matrix[c].sum()
+        out[name] = float(100.0 * matrix[c, c] / total) if total > 0 else float("nan")
+    out["overall"] = float(100.0 * np.trace(matrix) / max(matrix.sum(), 1e-12))
+    return out
+
+
+def labels_3d(mesh: TriangleMesh, gt: TriangleMesh, gt_labels: np.ndarray) -> dict:
+    """Area-weighted confusion of the exported faces' labels against the nearest true face's label."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(gt.vertices.astype(np.float32)), o3d.core.Tensor(gt.faces.astype(np.uint32)))
+    centroids = mesh.vertices[mesh.faces].mean(axis=1).astype(np.float32)
+    result = scene.compute_closest_points(o3d.core.Tensor(centroids))
+    nearest = result["primitive_ids"].numpy().astype(np.int64)
+    dist = np.linalg.norm(result["points"].numpy() - centroids, axis=1)
+    near = dist <= LABEL_DISTANCE_M
+    truth, pred, area = gt_labels[nearest[near]].astype(np.int64), face_probs(mesh).argmax(1)[near], mesh.face_areas()[near]
+    k = contract.NUM_CLASSES
+    matrix = np.bincount(truth * k + pred, weights=area, minlength=k * k).reshape(k, k)
+    return {"accuracy_pct": _per_class(matrix), "area_within_m2": float(area.sum()),
+            "area_beyond_m2": float(mesh.face_areas()[~near].sum()), "distance_m": LABEL_DISTANCE_M}
+
+
+def labels_in_views(mesh: TriangleMesh, scene: Path) -> dict:
+    """Mesh labels ray-cast into the sparse/0 cameras vs gt/semantics/, and the pseudo-labels semantics/
+    on the same pixels (those the mesh covers)."""
+    import open3d as o3d
+
+    from atlasgs_ns.data.colmap_model import read_colmap_model
+
+    gt_dir, pseudo_dir = scene / "gt" / "semantics", scene / "semantics"
+    for folder in (gt_dir, pseudo_dir):
+        if not folder.is_dir():
+            raise TruthError(f"{folder}: missing; the label scores in the views need it")
+    gt_files, pseudo_files = contract.list_map_files(gt_dir), contract.list_map_files(pseudo_dir)
+    model = read_colmap_model(find_sparse_dir(scene))
+    raycast = o3d.t.geometry.RaycastingScene()
+    raycast.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    face_labels = face_probs(mesh).argmax(1)
+    ours, pseudo = ConfusionMatrix(), ConfusionMatrix()
+    used = 0
+    for view in sorted(model.views, key=lambda v: v.name):
+        stem = Path(view.name).stem
+        if stem not in gt_files or stem not in pseudo_files:
+            continue
+        hw = contract.peek_map_hw(gt_files[stem])
+        truth, _ = contract.read_semantics(gt_files[stem], hw)
+        given, _ = contract.read_semantics(pseudo_files[stem], contract.peek_map_hw(pseudo_files[stem]))
+        if given.shape != truth.shape:
+            from atlasgs_ns.data.resize import resize_labels
+
+            given = resize_labels(given, truth.shape)
+        K = view.K * np.array([[hw[1] / view.width], [hw[0] / view.height], [1.0]])
+        R, t = view.world_to_camera[:3, :3], view.world_to_camera[:3, 3]
+        dirs = pixel_rays_camera(K, hw[1], hw[0]) @ R
+        rays = np.concatenate([np.broadcast_to(-R.T @ t, dirs.shape), dirs], -1).astype(np.float32)
+        ids = raycast.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy().astype(np.int64)
+        hit = ids != o3d.t.geometry.RaycastingScene.INVALID_ID
+        rendered = np.where(hit, face_labels[np.where(hit, ids, 0)], 0)
+        ours.add(truth.astype(np.int64), rendered, hit)
+        pseudo.add(truth.astype(np.int64), given.astype(np.int64), hit)
+        used += 1
+    if used == 0:
+        raise TruthError(f"{gt_dir}: no label map matches an image of the COLMAP model")
+    return {"mesh_labels_pct": _per_class(ours.matrix), "pseudo_labels_pct": _per_class(pseudo.matrix), "views": used}
+
+
+def evaluate_structure(run_dir: Path, scene: Path) -> dict:
+    """All metrics; raises StructureError / TruthError / MeshFileError naming the file."""
+    structure = read_structure(Path(run_dir) / "structure.json")
+    mesh_path = Path(run_dir) / "mesh.ply"
+    mesh = read_mesh(mesh_path)
+    if mesh.vertex_probs is None:
+        raise StructureError(f"{mesh_path}: no class probabilities (prob_<class> vertex properties); export the "
+                             "run with --semantic-mesh True (an atlasgs run)")
+    truth = read_structure_truth(scene)
+    g_pred = np.asarray(structure["gravity"], dtype=np.float64)
+    g_pred /= np.linalg.norm(g_pred)
+    centre = _mean_camera_centre(Path(scene))
+    out: dict = {"run_dir": str(run_dir), "scene": str(scene), "gravity_error_deg": angle_deg(g_pred, truth.gravity)}
+    for kind, true_value in (("floor", truth.floor_offset), ("ceiling", truth.ceiling_offset)):
+        pred = structure.get(kind)
+        out[f"{kind}_height_error_m"] = None if pred is None or true_value is None else plane_height_error(
+            g_pred, float(pred["offset"]), truth.gravity, true_value, centre, kind)
+        fit = (structure.get("mesh_planes") or {}).get(kind)
+        if fit is not None and true_value is not None:  # the plane fitted to the mesh: n.p + d = 0, n up
+            n = np.asarray(fit["normal"], dtype=np.float64)
+            value = float(fit["offset"]) if kind == "floor" else -float(fit["offset"])
+            out[f"{kind}_mesh_fit_height_error_m"] = plane_height_error(n, value, truth.gravity, true_value, centre, kind)
+    pred_dirs = np.asarray([d["normal"] for d in structure["wall_directions"]], dtype=np.float64).reshape(-1, 3)
+    out["wall_directions"] = match_directions(pred_dirs, truth.wall_normals, truth.gravity)
+    errors = [m["error_deg"] for m in out["wall_directions"] if m["error_deg"] is not None]
+    out["wall_direction_error_deg"] = {"max": max(errors) if errors else None,
+                                       "mean": float(np.mean(errors)) if errors else None,
+                                       "true": len(truth.wall_normals), "exported": len(pred_dirs)}
+    out["walls"] = match_walls(structure, truth)
+    offsets = [abs(w["offset_error_m"]) for w in out["walls"] if w["pred_index"] is not None]
+    out["wall_segment_error"] = {"source": truth.walls_source, "true": len(truth.walls), "matched": len(offsets),
+                                 "exported": len(structure["wall_segments"]),
+                                 "mean_abs_offset_m": float(np.mean(offsets)) if offsets else None,
+                                 "max_abs_offset_m": max(offsets) if offsets else None}
+    gt_mesh_path, gt_labels_path = Path(scene) / "gt" / "mesh.ply", Path(scene) / "gt" / "face_labels.npy"
+    if gt_mesh_path.is_file() and gt_labels_path.is_file():
+        out["labels_3d"] = labels_3d(mesh, read_mesh(gt_mesh_path), np.load(gt_labels_path))
+    out["labels_in_views"] = labels_in_views(mesh, Path(scene))
+    return out
+
+
+def format_table(m: dict) -> str:
+    def cm(v):
+        return "n/a" if v is None else f"{v * 100:+.2f} cm"
+
+    lines = [f"gravity error          {m['gravity_error_deg']:.3f} deg",
+             f"floor height error     {cm(m['floor_height_error_m'])}   (mesh fit {cm(m.get('floor_mesh_fit_height_error_m'))})",
+             f"ceiling height error   {cm(m['ceiling_height_error_m'])}   (mesh fit {cm(m.get('ceiling_mesh_fit_height_error_m'))})"]
+    wd = m["wall_direction_error_deg"]
+    lines.append(f"wall directions        {wd['true']} true, {wd['exported']} exported; matched errors (deg): "
+                 + ", ".join("n/a" if d["error_deg"] is None else f"{d['error_deg']:.2f}" for d in m["wall_directions"]))
+    ws = m["wall_segment_error"]
+    lines.append(f"wall segments          {ws['matched']}/{ws['true']} true walls matched ({ws['exported']} exported); "
+                 f"offset errors (cm): " + ", ".join("n/a" if w["pred_index"] is None else f"{w['offset_error_m'] * 100:+.1f}"
+                                                     for w in m["walls"]))
+    names = list(contract.CLASS_NAMES) + ["overall"]
+    lines.append("per-class accuracy %   " + " ".join(f"{n:>8}" for n in names))
+    rows = []
+    if "labels_3d" in m:
+        rows.append(("mesh (3D, area)", m["labels_3d"]["accuracy_pct"]))
+    rows += [("mesh (in views)", m["labels_in_views"]["mesh_labels_pct"]),
+             ("pseudo-labels", m["labels_in_views"]["pseudo_labels_pct"])]
+    for name, row in rows:
+        lines.append(f"  {name:<20} " + " ".join(f"{row[n]:8.2f}" for n in names))
+    return "\n".join(lines)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    import tyro
+
+    args = tyro.cli(EvalStructureArgs, args=argv)
+    output = args.output or Path(args.run_dir) / "eval_structure.json"
+    if output.exists() and not args.overwrite:
+        print(f"atlasgs-eval-structure: error: {output}: exists; pass --overwrite to replace it", file=sys.stderr)
+        return 2
+    try:
+        metrics = evaluate_structure(Path(args.run_dir), Path(args.scene))
+    except (StructureError, TruthError, MeshFileError, EvalInputError, contract.SceneDataError) as err:
+        print(f"atlasgs-eval-structure: error: {err}", file=sys.stderr)
+        return 2
+    print(format_table(metrics))
+    write_json(output, metrics, overwrite=args.overwrite)
+    print(f"wrote {output}")
+    return 0
+
+
+def entrypoint() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entrypoint()

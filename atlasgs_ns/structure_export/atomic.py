@@ -1,0 +1,20 @@
+"""Atomic writes of the structured outputs that refuse to replace a file unless asked to."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from atlasgs_ns.file_modes import replace_atomically
+
+
+def write_bytes_atomic(path: Path, data: bytes, overwrite: bool = False) -> Path:
+    """Writes `data` to `path` through a temporary file; refuses to replace a file unless `overwrite`."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path}: exists; pass --overwrite to replace it")
+    return replace_atomically(path, data)
+
+
+def write_json(path: Path, data: dict, overwrite: bool = False) -> Path:
+    return write_bytes_atomic(path, (json.dumps(data, indent=2) + "\n").encode("utf-8"), overwrite)

@@ -1,0 +1,253 @@
+"""Planes fitted to the class-labelled faces of a semantic mesh: wall segments, and the floor and ceiling.
+
+Faces stand for their centroids, weighted by area where it matters (areas, RMS). Wall segments come
+from repeated robust plane fits (`atlanta.ransac.fit_plane_ransac`: open3d's `segment_plane` plus a
+least-squares refit) on the near-vertical wall faces; each plane's inliers are split into runs along the
+wall where they leave a gap, so two collinear walls stay two segments. A plane is n.p + d = 0, |n| = 1.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import List, Optional
+
+import numpy as np
+from jaxtyping import Bool, Float
+
+from atlasgs_ns.atlanta.ransac import fit_plane_ransac
+from atlasgs_ns.fusion.mesh import TriangleMesh
+
+OTHER, WALL, FLOOR, CEILING = 0, 1, 2, 3
+
+
+@dataclass
+class FitConfig:
+    """Thresholds of the plane fits (metres and degrees)."""
+
+    distance: float = 0.03
+    """RANSAC inlier distance."""
+    max_wall_tilt_deg: float = 10.0
+    """Walls: plane normal within this of horizontal (faces: within 2x this)."""
+    max_horizontal_tilt_deg: float = 10.0
+    """Floor and ceiling: plane normal within this of gravity."""
+    max_face_angle_deg: float = 30.0
+    """A face joins a plane only if its normal is within this of the plane's."""
+    min_area: float = 0.2
+    """Smallest inlier area (m^2) of a wall segment."""
+    gap: float = 0.3
+    """Inliers further apart than this along the wall start a new segment."""
+    merge_angle_deg: float = 5.0
+    merge_distance: float = 0.1
+    """Runs of faces this parallel and this close to a wall's plane are layers of that wall and join it."""
+    max_planes: int = 32
+    iterations: int = 2000
+    sample: int = 20000
+    """RANSAC hypotheses are scored on at most this many faces of the pool (inliers: all of them)."""
+    patience: int = 6
+    """Stop after this many plane fits in a row that yield no segment."""
+    seed: int = 0
+
+
+@dataclass
+class FittedPlane:
+    normal: Float[np.ndarray, "3"]
+    offset: float
+    inlier_area: float
+    rms: float
+    num_faces: int
+
+
+@dataclass
+class WallSegment(FittedPlane):
+    """A planar wall: the plane, and its extent along the floor as a range of t = p . along."""
+
+    along: Float[np.ndarray, "3"] = None  # horizontal unit vector in the wall plane (gravity x normal)
+    t_range: tuple = (0.0, 0.0)
+    height_range: tuple = (0.0, 0.0)
+    """Range of p . gravity of the inlier faces."""
+    tilt_deg: float = 0.0
+    """Angle between the plane normal and the horizontal plane."""
+
+    def endpoints(self, height: float, gravity: np.ndarray) -> Float[np.ndarray, "2 3"]:
+        """The segment's two ends on the plane's line at `height` along gravity: p = t along + height g + s m,
+        m the horizontal part of the normal."""
+        g = np.asarray(gravity, dtype=np.float64)
+        m = self.normal - (self.normal @ g) * g
+        m /= np.linalg.norm(m)
+        s = -(self.offset + height * float(self.normal @ g)) / float(self.normal @ m)
+        return np.stack([t * self.along + height * g + s * m for t in self.t_range])
+
+    @property
+    def length(self) -> float:
+        return float(self.t_range[1] - self.t_range[0])
+
+
+@dataclass
+class Faces:
+    """What the fits need of a semantic mesh, computed once: per face [F] label, unit normal [F, 3],
+    area [F] and centroid [F, 3]."""
+
+    labels: np.ndarray
+    normals: np.ndarray
+    areas: np.ndarray
+    centroids: np.ndarray
+
+
+def faces_of(mesh) -> Faces:
+    """Faces of a TriangleMesh (a Faces passes through)."""
+    if isinstance(mesh, Faces):
+        return mesh
+    tri = mesh.vertices[mesh.faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(cross, axis=1)
+    normals = np.divide(cross, norm[:, None], out=np.zeros_like(cross), where=norm[:, None] > 0)
+    return Faces(face_probs(mesh).argmax(axis=1), normals, 0.5 * norm, tri.mean(axis=1))
+
+
+def face_probs(mesh: TriangleMesh) -> Float[np.ndarray, "f c"]:
+    """Mean of the three vertices' class probabilities per face."""
+    if mesh.vertex_probs is None:
+        raise ValueError("the mesh has no class probabilities (export it with --semantic-mesh)")
+    p, f = mesh.vertex_probs, mesh.faces
+    return (p[f[:, 0]] + p[f[:, 1]] + p[f[:, 2]]) / 3.0
+
+
+def _weighted_rms(dist: np.ndarray, weight: np.ndarray) -> float:
+    return float(math.sqrt(np.sum(weight * dist**2) / max(np.sum(weight), 1e-12)))
+
+
+def _runs(t: np.ndarray, gap: float) -> List[np.ndarray]:
+    """Index arrays of the runs of sorted t with no gap wider than `gap`."""
+    order = np.argsort(t)
+    breaks = np.nonzero(np.diff(t[order]) > gap)[0] + 1
+    return np.split(order, breaks)
+
+
+def fit_class_plane(mesh, label: int, gravity: np.ndarray, config: FitConfig = FitConfig()
+                    ) -> Optional[FittedPlane]:
+    """The dominant horizontal plane of the faces (TriangleMesh or Faces) labelled `label` (floor or ceiling), normal along
+    +gravity; None with too few such faces."""
+    g = np.asarray(gravity, dtype=np.float64)
+    faces = faces_of(mesh)
+    labels, normals, areas = faces.labels, faces.normals, faces.areas
+    cos_max = math.cos(math.radians(2 * config.max_horizontal_tilt_deg))
+    keep = (labels == label) & (np.abs(normals @ g) >= cos_max) & (areas > 0)
+    if keep.sum() < 10:
+        return None
+    centroids = faces.centroids[keep]
+    normal, offset = _ransac(centroids, config, np.random.default_rng(config.seed), config.seed)
+    if normal @ g < 0:
+        normal, offset = -normal, -offset
+    if normal @ g < math.cos(math.radians(config.max_horizontal_tilt_deg)):
+        return None
+    inl = np.abs(centroids @ normal + offset) <= config.distance
+    weights = areas[keep][inl]
+    normal, offset = _weighted_plane(centroids[inl], weights, normal)
+    dist = centroids[inl] @ normal + offset
+    return FittedPlane(normal, float(offset), float(weights.sum()), _weighted_rms(dist, weights), int(inl.sum()))
+
+
+def _ransac(points: np.ndarray, config: FitConfig, rng: np.random.Generator, seed: int) -> tuple[np.ndarray, float]:
+    """RANSAC plane (normal, offset) of points [N, 3], hypotheses scored on at most `config.sample` of them."""
+    sample = points if len(points) <= config.sample else points[rng.choice(len(points), config.sample, replace=False)]
+    fit = fit_plane_ransac(sample, config.distance, config.iterations, seed)
+    return fit.normal, fit.offset
+
+
+def _weighted_plane(points: np.ndarray, weights: np.ndarray, like: np.ndarray) -> tuple[np.ndarray, float]:
+    """Area-weighted total least-squares plane of points [N, 3], its normal on the side of `like`."""
+    centroid = (weights[:, None] * points).sum(0) / weights.sum()
+    normal = np.linalg.svd((points - centroid) * np.sqrt(weights)[:, None], full_matrices=False)[2][-1]
+    if normal @ like < 0:
+        normal = -normal
+    return normal, -float(normal @ centroid)
+
+
+def fit_wall_segments(mesh, gravity: np.ndarray, inside: Optional[np.ndarray] = None,
+                      config: FitConfig = FitConfig()) -> List[WallSegment]:
+    """Planar wall segments of the wall-labelled, near-vertical faces (of a TriangleMesh or its Faces),
+    largest inlier area first.
+
+    inside: a point [3] on the room side (e.g. the mean camera centre); normals are oriented towards it.
+    """
+    g = np.asarray(gravity, dtype=np.float64)
+    g = g / np.linalg.norm(g)
+    faces = faces_of(mesh)
+    labels, normals, areas = faces.labels, faces.normals, faces.areas
+    sin_max = math.sin(math.radians(2 * config.max_wall_tilt_deg))
+    keep = (labels == WALL) & (np.abs(normals @ g) <= sin_max) & (areas > 0)
+    points = faces.centroids[keep]
+    weights, face_normals = areas[keep], normals[keep]
+    cos_face = math.cos(math.radians(config.max_face_angle_deg))
+    free = np.ones(len(points), dtype=bool)
+    groups: List[np.ndarray] = []
+    sin_plane = math.sin(math.radians(config.max_wall_tilt_deg))
+    rng = np.random.default_rng(config.seed)
+    fruitless = 0
+    for attempt in range(4 * config.max_planes):
+        if (len(groups) >= config.max_planes or free.sum() < 10 or weights[free].sum() < config.min_area
+                or fruitless >= config.patience):
+            break
+        pool = np.nonzero(free)[0]
+        normal, offset = _ransac(points[pool], config, rng, config.seed + attempt)
+        near = np.abs(points[pool] @ normal + offset) <= config.distance
+        # faces of a neighbouring wall near the corner are close to the plane but face elsewhere: they stay
+        members = pool[near & (np.abs(face_normals[pool] @ normal) >= cos_face)]
+        fruitless += 1
+        if len(members) < 3 or abs(normal @ g) > sin_plane:
+            free[pool[near]] = False  # not a wall plane: its faces leave the pool
+            continue
+        free[members] = False
+        along = np.cross(g, normal)
+        along /= np.linalg.norm(along)
+        for run in _runs(points[members] @ along, config.gap):
+            idx = members[run]
+            if weights[idx].sum() < config.min_area or len(idx) < 3:
+                continue
+            groups.append(idx)
+            fruitless = 0
+    groups = _merge_layers(groups, points, weights, g, inside, config)
+    segments = [_segment(points[idx], weights[idx], g, inside) for idx in groups]
+    segments.sort(key=lambda s: -s.inlier_area)
+    return segments
+
+
+def _merge_layers(groups: List[np.ndarray], points: np.ndarray, weights: np.ndarray, g: np.ndarray,
+                  inside: Optional[np.ndarray], config: FitConfig) -> List[np.ndarray]:
+    """Joins the runs that are layers of one wall (a reconstructed wall is thicker than the RANSAC band):
+    normals within merge_angle_deg, the run's centroid within merge_distance of the wall's plane, and
+    overlapping (up to `gap`) along it. Largest first; each join refits the plane."""
+    cos_merge = math.cos(math.radians(config.merge_angle_deg))
+    merged: List[tuple] = []  # (segment, indices)
+    for idx in sorted(groups, key=lambda i: -weights[i].sum()):
+        seg = _segment(points[idx], weights[idx], g, inside)
+        centroid = (weights[idx, None] * points[idx]).sum(0) / weights[idx].sum()
+        for k, (wall, members) in enumerate(merged):
+            t = points[idx] @ wall.along
+            if (seg.normal @ wall.normal >= cos_merge and abs(centroid @ wall.normal + wall.offset) <= config.merge_distance
+                    and t.min() <= wall.t_range[1] + config.gap and t.max() >= wall.t_range[0] - config.gap):
+                joined = np.concatenate([members, idx])
+                merged[k] = (_segment(points[joined], weights[joined], g, inside), joined)
+                break
+        else:
+            merged.append((seg, idx))
+    return [members for _, members in merged]
+
+
+def _segment(points: np.ndarray, weights: np.ndarray, g: np.ndarray, inside: Optional[np.ndarray]) -> WallSegment:
+    """Least-squares plane (area-weighted) of one run of wall faces and its extent."""
+    centroid = (weights[:, None] * points).sum(0) / weights.sum()
+    normal, offset = _weighted_plane(points, weights, np.asarray(inside) - centroid if inside is not None else
+                                     np.ones(3))
+    along = np.cross(g, normal)
+    along /= np.linalg.norm(along)
+    t = points @ along
+    h = points @ g
+    dist = points @ normal + offset
+    lo, hi = np.percentile(t, [0.5, 99.5])
+    return WallSegment(normal=normal, offset=offset, inlier_area=float(weights.sum()), rms=_weighted_rms(dist, weights),
+                       num_faces=int(len(points)), along=along, t_range=(float(lo), float(hi)),
+                       height_range=(float(h.min()), float(h.max())),
+                       tilt_deg=float(math.degrees(math.asin(min(1.0, abs(normal @ g))))))
+

@@ -1,0 +1,219 @@
+"""`structure.json`: the Atlanta frame, floor and ceiling, wall directions and wall segments of an export.
+
+Everything is in the frame and units of the scene's sparse/0 (the mesh's frame). Planes follow the
+paper's convention (floor d_f + n_g.p = 0, ceiling d_c - n_g.p = 0, n_g up), so heights along n_g are
+-d_f (floor) and d_c (ceiling). The plan frame (origin on the floor, x and y horizontal) is the 2D frame
+of the floor plan: p = origin + x x_axis + y y_axis + h up.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+from jaxtyping import Float
+
+from atlasgs_ns.atlanta.frames import PlaneEstimate
+from atlasgs_ns.atlanta.wall_directions import estimate_wall_directions, horizontal_angles_deg, horizontal_basis
+from atlasgs_ns.fusion.mesh import TriangleMesh
+from atlasgs_ns.structure_export.planes import (CEILING, FLOOR, WALL, FitConfig, FittedPlane, WallSegment,
+                                                faces_of, fit_class_plane, fit_wall_segments)
+
+FORMAT = "atlasgs-structure"
+VERSION = 1
+CONVENTION = ("planes n.p + d = 0 (|n| = 1); floor d_f + up.p = 0 and ceiling d_c - up.p = 0, so the floor lies at "
+              "height -d_f and the ceiling at d_c along up; plan coordinates (x, y) of a point p are "
+              "((p - origin).x_axis, (p - origin).y_axis); azimuths are angles of horizontal wall normals from "
+              "x_axis towards y_axis, in [0, 180)")
+
+
+class StructureError(ValueError):
+    """The structured outputs cannot be made or read; the message says which input and why."""
+
+
+class StructureFileError(StructureError):
+    """A structure.json that cannot be used; the message names the file."""
+
+
+def plan_frame(gravity: np.ndarray, floor_offset: Optional[float]) -> Dict[str, np.ndarray]:
+    """Origin (the floor point nearest the world origin, or the origin without a floor) and axes."""
+    g = np.asarray(gravity, dtype=np.float64)
+    g = g / np.linalg.norm(g)
+    e1, e2 = horizontal_basis(g)
+    origin = -(floor_offset or 0.0) * g
+    return {"origin": origin, "x_axis": e1, "y_axis": e2, "up": g}
+
+
+def to_plan(points: Float[np.ndarray, "n 3"], frame: Dict[str, np.ndarray]) -> Float[np.ndarray, "n 2"]:
+    rel = np.asarray(points, dtype=np.float64).reshape(-1, 3) - frame["origin"]
+    return np.stack([rel @ frame["x_axis"], rel @ frame["y_axis"]], axis=1)
+
+
+def floor_outline(points: Float[np.ndarray, "n 2"], cell: float = 0.05, close_cells: int = 3
+                  ) -> Float[np.ndarray, "k 2"]:
+    """Outer boundary of the largest region covered by plan points: occupancy raster of `cell`, a
+    morphological closing of `close_cells` (bridges the footprints of furniture), OpenCV's outer contour,
+    simplified to `cell`. [0, 2] without points."""
+    import cv2
+
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if len(points) < 3:
+        return np.zeros((0, 2))
+    lo = points.min(0) - (close_cells + 2) * cell
+    ij = np.floor((points - lo) / cell).astype(np.int64)
+    shape = ij.max(0) + close_cells + 3
+    grid = np.zeros((int(shape[1]), int(shape[0])), dtype=np.uint8)
+    grid[ij[:, 1], ij[:, 0]] = 255
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_cells + 1, 2 * close_cells + 1))
+    grid = cv2.morphologyEx(grid, cv2.MORPH_CLOSE, kernel)
+    contours, _ = cv2.findContours(grid, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return np.zeros((0, 2))
+    largest = max(contours, key=cv2.contourArea)
+    simplified = cv2.approxPolyDP(largest, 1.0, True).reshape(-1, 2).astype(np.float64)
+    return (simplified + 0.5) * cell + lo
+
+
+def _polygon_area(poly: np.ndarray) -> float:
+    if len(poly) < 3:
+        return 0.0
+    x, y = poly[:, 0], poly[:, 1]
+    return float(0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def _plane_record(plane: Optional[FittedPlane]) -> Optional[dict]:
+    if plane is None:
+        return None
+    return {"normal": plane.normal.tolist(), "offset": plane.offset, "inlier_area_m2": plane.inlier_area,
+            "rms_m": plane.rms, "num_faces": plane.num_faces}
+
+
+def wall_directions_record(segments: Sequence[WallSegment], gravity: np.ndarray) -> List[dict]:
+    """Dominant wall directions of the fitted wall segments: their normals' azimuths, weighted by inlier area
+    (`atlanta.wall_directions.estimate_wall_directions`: histogram peaks and a weighted circular mean).
+    support: share of the segments' inlier area; support_area_m2: that area."""
+    if not segments:
+        return []
+    areas = np.array([s.inlier_area for s in segments])
+    weights = np.zeros((len(segments), 4))
+    weights[:, WALL] = areas / areas.max()
+    found = estimate_wall_directions(np.stack([s.normal for s in segments]), weights, gravity, min_probability=0.0)
+    total = float(areas.sum())
+    return [{"azimuth_deg": float(a), "normal": d.tolist(), "support": float(s), "support_area_m2": float(s) * total}
+            for a, d, s in zip(found.angles_deg, found.directions, found.shares)]
+
+
+def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: Float[np.ndarray, "n 3"],
+                    class_names: Sequence[str], config: FitConfig = FitConfig(), source: Optional[dict] = None) -> dict:
+    """structure.json content from a semantic mesh (sparse/0 frame) and the learned plane indicators
+    (`planes`, already mapped to that frame)."""
+    if planes.gravity is None:
+        raise StructureError("the run's plane indicators hold no valid gravity (no floor or ceiling was found in "
+                         "training); structure.json needs it")
+    if mesh.vertex_probs is None:
+        raise StructureError("the mesh has no class probabilities; structure.json needs the semantic mesh")
+    g = np.asarray(planes.gravity, dtype=np.float64)
+    g = g / np.linalg.norm(g)
+    frame = plan_frame(g, planes.floor_offset)
+    centres = np.asarray(camera_centres, dtype=np.float64).reshape(-1, 3)
+    inside = centres.mean(0) if len(centres) else None
+    faces = faces_of(mesh)
+    segments = fit_wall_segments(faces, g, inside, config)
+    floor_fit = fit_class_plane(faces, FLOOR, g, config)
+    ceiling_fit = fit_class_plane(faces, CEILING, g, config)
+    floor_height = None if planes.floor_offset is None else -float(planes.floor_offset)
+    ceiling_height = None if planes.ceiling_offset is None else float(planes.ceiling_offset)
+    base = floor_height if floor_height is not None else 0.0
+    directions = wall_directions_record(segments, g)
+    walls = []
+    for seg in segments:
+        ends = seg.endpoints(base, g)
+        azimuth = float(horizontal_angles_deg(seg.normal, g)[0])  # the plan frame's axes are horizontal_basis(g)
+        nearest = None
+        if directions:
+            diffs = [abs((azimuth - d["azimuth_deg"] + 90.0) % 180.0 - 90.0) for d in directions]
+            nearest = int(np.argmin(diffs))
+        walls.append({"normal": seg.normal.tolist(), "offset": seg.offset, "azimuth_deg": azimuth,
+                      "tilt_deg": seg.tilt_deg, "endpoints": ends.tolist(), "endpoints_plan": to_plan(ends, frame).tolist(),
+                      "length_m": seg.length, "height_range": list(seg.height_range),
+                      "inlier_area_m2": seg.inlier_area, "rms_m": seg.rms, "num_faces": seg.num_faces,
+                      "direction_index": nearest})
+    labels, areas = faces.labels, faces.areas
+    floor_faces = labels == FLOOR
+    outline = floor_outline(to_plan(mesh.vertices[mesh.faces[floor_faces]].reshape(-1, 3), frame)) if floor_faces.any() \
+        else np.zeros((0, 2))
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "frame": "world frame and units of the scene's sparse/0 (metres for metric scenes)",
+        "convention": CONVENTION,
+        "source": dict(source or {}),
+        "gravity": g.tolist(),
+        "floor": None if floor_height is None else {"offset": float(planes.floor_offset), "height": floor_height,
+                                                     "source": planes.source},
+        "ceiling": None if ceiling_height is None else {"offset": ceiling_height, "height": ceiling_height,
+                                                         "source": planes.source},
+        "room_height_m": None if floor_height is None or ceiling_height is None else ceiling_height - floor_height,
+        "mesh_planes": {"floor": _plane_record(floor_fit), "ceiling": _plane_record(ceiling_fit)},
+        "plan_frame": {k: v.tolist() for k, v in frame.items()},
+        "wall_directions": directions,
+        "wall_segments": walls,
+        "floor_outline_plan": outline.tolist(),
+        "floor_outline_area_m2": _polygon_area(outline),
+        "camera_path_plan": to_plan(centres, frame).tolist(),
+        "class_area_m2": {name: float(areas[labels == c].sum()) for c, name in enumerate(class_names)},
+        "fit": {"distance_m": config.distance, "max_wall_tilt_deg": config.max_wall_tilt_deg,
+                "min_area_m2": config.min_area, "gap_m": config.gap},
+    }
+
+
+_REQUIRED = {"format": str, "version": int, "gravity": list, "plan_frame": dict, "wall_directions": list,
+             "wall_segments": list, "floor_outline_plan": list, "camera_path_plan": list}
+_SEGMENT_KEYS = ("normal", "offset", "endpoints", "endpoints_plan", "inlier_area_m2", "rms_m")
+
+
+def validate_structure(data: dict, path: Path) -> dict:
+    """Checks the keys and shapes every reader relies on; StructureFileError naming `path` otherwise."""
+    if not isinstance(data, dict):
+        raise StructureFileError(f"{path}: not a JSON object")
+    for key, kind in _REQUIRED.items():
+        if key not in data:
+            raise StructureFileError(f"{path}: missing key '{key}' (not a structure.json of ns-export atlasgs-mesh?)")
+        if not isinstance(data[key], kind):
+            raise StructureFileError(f"{path}: '{key}' must be a {kind.__name__}, got {type(data[key]).__name__}")
+    if data["format"] != FORMAT:
+        raise StructureFileError(f"{path}: format is {data['format']!r}, expected {FORMAT!r}")
+    if data["version"] > VERSION:
+        raise StructureFileError(f"{path}: version {data['version']} is newer than this reader ({VERSION})")
+    if np.asarray(data["gravity"], dtype=np.float64).shape != (3,):
+        raise StructureFileError(f"{path}: 'gravity' must hold 3 numbers")
+    for name in ("floor", "ceiling"):
+        plane = data.get(name)
+        if plane is not None and not (isinstance(plane, dict) and isinstance(plane.get("offset"), (int, float))):
+            raise StructureFileError(f"{path}: '{name}' must be null or an object with a numeric 'offset'")
+    for i, seg in enumerate(data["wall_segments"]):
+        missing = [k for k in _SEGMENT_KEYS if k not in seg]
+        if missing:
+            raise StructureFileError(f"{path}: wall_segments[{i}] lacks {missing}")
+        if np.asarray(seg["normal"], dtype=np.float64).shape != (3,) or \
+                np.asarray(seg["endpoints_plan"], dtype=np.float64).shape != (2, 2):
+            raise StructureFileError(f"{path}: wall_segments[{i}] needs a normal [3] and endpoints_plan [2, 2]")
+    for i, d in enumerate(data["wall_directions"]):
+        if "azimuth_deg" not in d or np.asarray(d.get("normal"), dtype=np.float64).shape != (3,):
+            raise StructureFileError(f"{path}: wall_directions[{i}] needs azimuth_deg and a normal [3]")
+    return data
+
+
+def read_structure(path: Path) -> dict:
+    """Parses and validates a structure.json; StructureFileError naming the file on any problem."""
+    import json
+
+    path = Path(path)
+    if not path.is_file():
+        raise StructureFileError(f"{path}: not found (export the run with ns-export atlasgs-mesh first)")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise StructureFileError(f"{path}: not readable as JSON ({err})") from None
+    return validate_structure(data, path)

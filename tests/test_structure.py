@@ -1,0 +1,383 @@
+"""Structured outputs: semantic TSDF fusion, plane fits, structure.json, floor plan, snapping and
+atlasgs-eval-structure (constructed meshes and scenes with known labels and planes)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from atlasgs_ns.atlanta.frames import PlaneEstimate
+from atlasgs_ns.data.synth.layout import make_room
+from atlasgs_ns.data.synth.world import WorldTransform
+from atlasgs_ns.eval.depth_render import PinholeCamera, render_depth
+from atlasgs_ns.fusion import DepthFrame, TriangleMesh, concatenate_meshes, fuse_tsdf, read_mesh, write_mesh
+from atlasgs_ns.fusion.primitives import box_mesh, look_at_viewmat
+from atlasgs_ns.fusion.tsdf_open3d import open3d_available
+from atlasgs_ns.structure_export.planes import FitConfig, fit_wall_segments
+from atlasgs_ns.structure_export.snapping import planes_from_structure, snap_to_planes
+from atlasgs_ns.structure_export.structure import StructureFileError, build_structure, read_structure
+
+CLASSES = ("other", "wall", "floor", "ceiling")
+OTHER, WALL, FLOOR, CEILING = range(4)
+needs_open3d = pytest.mark.skipif(not open3d_available(), reason="open3d does not import")
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+ROOM = np.array([2.0, 1.5, 1.2])
+BOX_LO, BOX_HI = np.array([0.8, 0.5, 0.0]), np.array([1.2, 0.9, 0.4])
+
+
+def box_room_truth(points: np.ndarray) -> np.ndarray:
+    """Class of points on the 2 x 1.5 x 1.2 m room with a box on the floor (nearest surface)."""
+    in_box = np.all((points > BOX_LO - 0.02) & (points < BOX_HI + 0.02), axis=1)
+    d_floor, d_ceiling = np.abs(points[:, 2]), np.abs(points[:, 2] - ROOM[2])
+    d_wall = np.minimum(np.minimum(np.abs(points[:, 0]), np.abs(points[:, 0] - ROOM[0])),
+                        np.minimum(np.abs(points[:, 1]), np.abs(points[:, 1] - ROOM[1])))
+    labels = np.stack([np.full(len(points), np.inf), d_wall, d_floor, d_ceiling], 1).argmin(1)
+    labels[in_box] = OTHER
+    return labels
+
+
+@pytest.fixture(scope="module")
+def labelled_frames():
+    return {wrong: make_labelled_frames(wrong=wrong) for wrong in (0.0, 0.2)}
+
+
+def make_labelled_frames(n_views: int = 12, wrong: float = 0.2):
+    """Exact depth views of the room, with one-hot labels of which a share `wrong` of the pixels (random, per
+    view) carry a wrong class."""
+    gt = concatenate_meshes([box_mesh([0, 0, 0], ROOM, cell=0.1, inward=True), box_mesh(BOX_LO, BOX_HI, cell=0.05)])
+    K = np.array([[100.0, 0, 80], [0, 100.0, 60], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    frames = []
+    for a in np.linspace(0, 2 * np.pi, n_views, endpoint=False):
+        eye = np.array([1.0, 0.75, 0.8]) + 0.45 * np.array([np.cos(a), 0.7 * np.sin(a), 0])
+        target = np.array([1.0, 0.75, 0.3]) + np.array([np.cos(a + 2), np.sin(a + 2), 0])
+        cam = PinholeCamera(K, look_at_viewmat(eye, target), 160, 120)
+        depth = render_depth(gt, [cam], backend="torch", device="cpu")[0]
+        depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+        frame = DepthFrame(depth, K, cam.viewmat)
+        pts = np.zeros((120 * 160, 3))
+        valid = (depth > 0).reshape(-1)
+        pts[valid] = frame.backproject(10.0)
+        labels = box_room_truth(pts)
+        flip = rng.random(len(labels)) < wrong
+        labels[flip] = (labels[flip] + rng.integers(1, 4, flip.sum())) % 4
+        frame.semantics = np.eye(4, dtype=np.float32)[labels].reshape(120, 160, 4)
+        frames.append(frame)
+    return frames
+
+
+@pytest.mark.parametrize("wrong, expected", [(0.0, 0.99), (0.2, 0.87)])
+@pytest.mark.parametrize("backend", [pytest.param("open3d", marks=needs_open3d), "torch"])
+def test_fused_labels_recover_the_known_classes(labelled_frames, backend, wrong, expected):
+    """Exact labels stay exact; with a fifth of every view's pixels wrong (at random) the fused labels are
+    right more often than any single view (80 %): each vertex averages the views that see it."""
+    mesh = fuse_tsdf(labelled_frames[wrong], voxel_size=0.02, backend=backend, device="cpu", progress=False)
+    assert mesh.vertex_probs is not None and mesh.vertex_probs.shape == (mesh.num_vertices, 4)
+    assert np.allclose(mesh.vertex_probs.sum(1), 1.0)
+    truth = box_room_truth(mesh.vertices)
+    v = mesh.vertices
+    # away from class borders (edges of the room and the box), where the truth itself is ambiguous
+    margin = 0.06
+    far = (np.minimum(v, ROOM - v) > margin).sum(1) >= 2
+    far &= ~np.all((v > BOX_LO - margin) & (v < BOX_HI + margin), axis=1) | np.all(
+        (v > BOX_LO + margin) & (v < BOX_HI - margin), axis=1)
+    assert far.sum() > 1000
+    accuracy = (mesh.vertex_labels[far] == truth[far]).mean()
+    assert accuracy > expected, f"{backend}: {accuracy:.3f} of the vertices carry their class"
+
+
+def test_fusion_without_semantics_gives_no_probabilities(labelled_frames):
+    frames = [DepthFrame(f.depth, f.K, f.viewmat) for f in labelled_frames[0.0][:2]]
+    assert fuse_tsdf(frames, voxel_size=0.05, backend="torch", device="cpu", progress=False).vertex_probs is None
+    with pytest.raises(ValueError, match="semantics must be"):
+        DepthFrame(frames[0].depth, frames[0].K, frames[0].viewmat, semantics=np.zeros((3, 3, 4)))
+
+
+def test_semantic_ply_roundtrip(tmp_path):
+    rng = np.random.default_rng(1)
+    probs = rng.dirichlet(np.ones(4), 5)
+    mesh = TriangleMesh(rng.random((5, 3)), [[0, 1, 2], [2, 3, 4]], rng.random((5, 3)), probs)
+    path = write_mesh(tmp_path / "m.ply", mesh, class_names=CLASSES)
+    header = path.read_bytes().split(b"end_header")[0].decode()
+    assert "property uchar label" in header and all(f"property float prob_{c}" in header for c in CLASSES)
+    back = read_mesh(path)
+    assert np.allclose(back.vertex_probs, probs, atol=1e-6)
+    assert np.array_equal(back.vertex_labels, probs.argmax(1))
+    assert np.allclose(back.vertex_colors, mesh.vertex_colors, atol=1 / 255)
+    selected = back.select_faces(np.array([False, True]))  # probabilities follow the kept vertices
+    assert np.allclose(selected.vertex_probs, probs[2:], atol=1e-6)
+    with pytest.raises(ValueError, match="class names"):
+        write_mesh(tmp_path / "n.ply", mesh, class_names=CLASSES[:3])
+
+
+def labelled_room(seed: int = 3, world: WorldTransform = WorldTransform.identity(), noise: float = 0.0):
+    """A generator room (oblique outline, furniture) as a mesh with one-hot vertex labels, in `world`."""
+    geo = make_room(np.random.default_rng(seed), max_edge=0.1)
+    labels = np.zeros(len(geo.vertices), int)
+    labels[geo.triangles.ravel()] = np.repeat(geo.face_labels, 3)
+    vertices = world.apply(geo.vertices)
+    if noise:
+        vertices = vertices + np.random.default_rng(seed).normal(0, noise, vertices.shape)
+    mesh = TriangleMesh(vertices, geo.triangles, None, np.eye(4)[labels])
+    planes = PlaneEstimate(world.up, -float(world.up @ world.translation),
+                           geo.ceiling_height + float(world.up @ world.translation), source="test")
+    return geo, mesh, planes
+
+
+def true_walls(geo, world):
+    polygon = geo.floor_polygon
+    out = []
+    for i in range(len(polygon)):
+        a, b = polygon[i], polygon[(i + 1) % len(polygon)]
+        edge = (b - a) / np.linalg.norm(b - a)
+        n = world.rotation @ np.array([-edge[1], edge[0], 0.0])
+        p = world.apply(np.array([[a[0], a[1], 0.0]]))[0]
+        out.append((n, -float(n @ p), float(np.linalg.norm(b - a))))
+    return out
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.005])
+def test_wall_segments_of_a_rotated_room(noise):
+    world = WorldTransform.random(np.random.default_rng(7))
+    geo, mesh, planes = labelled_room(world=world, noise=noise)
+    centre = world.apply(np.array([[0.0, 0.0, 1.5]]))
+    segments = fit_wall_segments(mesh, world.up, centre[0], FitConfig())
+    truth = true_walls(geo, world)
+    assert len(segments) == len(truth)
+    for n, d, length in truth:
+        seg = max(segments, key=lambda s: s.normal @ n)
+        assert math.degrees(math.acos(min(1.0, seg.normal @ n))) < (0.05 if noise == 0 else 0.5)
+        assert abs(seg.offset - d) < 0.002
+        assert abs(seg.length - length) < 0.15  # the ends are the 0.5 / 99.5 % of the inlier faces
+        assert seg.rms == pytest.approx(noise / math.sqrt(3), abs=0.001)  # of face centroids: 3-vertex means
+        assert seg.inlier_area == pytest.approx(length * geo.ceiling_height, rel=0.12)
+
+
+def test_structure_json_content_and_schema(tmp_path):
+    world = WorldTransform.random(np.random.default_rng(11))
+    geo, mesh, planes = labelled_room(world=world)
+    cams = world.apply(np.array([[0.0, 0.0, 1.4], [0.5, 0.3, 1.5]]))
+    s = build_structure(mesh, planes, cams, CLASSES)
+    assert s["gravity"] == pytest.approx(world.up.tolist())
+    assert s["floor"]["height"] == pytest.approx(float(world.up @ world.translation))
+    assert s["room_height_m"] == pytest.approx(geo.ceiling_height)
+    assert s["mesh_planes"]["floor"]["rms_m"] < 1e-6
+    found = sorted(d["azimuth_deg"] for d in s["wall_directions"])
+    assert len(found) == len(geo.wall_directions_deg)
+    assert abs(sum(d["support"] for d in s["wall_directions"]) - 1.0) < 0.02
+    # floor outline: the room's outline (area of the polygon, up to the raster's half cell)
+    poly = geo.floor_polygon
+    area = 0.5 * abs(np.dot(poly[:, 0], np.roll(poly[:, 1], -1)) - np.dot(poly[:, 1], np.roll(poly[:, 0], -1)))
+    assert s["floor_outline_area_m2"] == pytest.approx(area, rel=0.03)
+    # camera path in plan coordinates: back to the world through the plan frame
+    f = {k: np.array(v) for k, v in s["plan_frame"].items()}
+    xy = np.array(s["camera_path_plan"])
+    back = f["origin"] + xy[:, :1] * f["x_axis"] + xy[:, 1:] * f["y_axis"]
+    assert np.allclose(back - (back @ f["up"])[:, None] * f["up"], cams - (cams @ f["up"])[:, None] * f["up"])
+    path = tmp_path / "structure.json"
+    path.write_text(json.dumps(s))
+    assert read_structure(path)["wall_segments"] == s["wall_segments"]
+    for broken, message in ((dict(s, format="x"), "format"), ({k: v for k, v in s.items() if k != "gravity"}, "gravity"),
+                            (dict(s, wall_segments=[{"normal": [1, 0, 0]}]), r"wall_segments\[0\] lacks"),
+                            (dict(s, gravity=[0, 1]), "3 numbers"), (dict(s, version=99), "newer")):
+        path.write_text(json.dumps(broken))
+        with pytest.raises(StructureFileError, match=message) as err:
+            read_structure(path)
+        assert str(path) in str(err.value)
+    path.write_text("{not json")
+    with pytest.raises(StructureFileError, match="not readable as JSON"):
+        read_structure(path)
+    with pytest.raises(StructureFileError, match="not found"):
+        read_structure(tmp_path / "absent.json")
+
+
+def test_structure_needs_gravity_and_labels():
+    from atlasgs_ns.structure_export.structure import StructureError
+
+    _, mesh, planes = labelled_room()
+    with pytest.raises(StructureError, match="no valid gravity"):
+        build_structure(mesh, PlaneEstimate(None, None, None), np.zeros((1, 3)), CLASSES)
+    with pytest.raises(StructureError, match="no class probabilities"):
+        build_structure(TriangleMesh(mesh.vertices, mesh.faces), planes, np.zeros((1, 3)), CLASSES)
+
+
+def test_snapping_moves_only_near_vertices_of_the_planes_class():
+    _, clean, planes = labelled_room()
+    _, mesh, _ = labelled_room(noise=0.01)
+    s = build_structure(mesh, planes, np.array([[0.0, 0.0, 1.5]]), CLASSES)
+    snap_planes = planes_from_structure(s)
+    assert len(snap_planes) == len(s["wall_segments"]) + 2
+    snapped, report = snap_to_planes(mesh, snap_planes, tolerance=0.02)
+    shift = np.linalg.norm(snapped.vertices - mesh.vertices, axis=1)
+    moved = shift > 0
+    assert report["moved"] == moved.sum() and report["max_shift_m"] <= 0.02 + 1e-9
+    assert report["mean_shift_m"] == pytest.approx(shift[moved].mean())
+    assert 0.5 < report["moved_share"] < 0.95  # noise of 1 cm: most vertices lie within 2 cm of their plane
+    labels = mesh.vertex_labels
+    assert not moved[labels == OTHER].any()  # furniture is never flattened onto a wall or the floor
+    # every moved vertex now lies on one of the planes
+    on_plane = np.min(np.stack([np.abs(snapped.vertices[moved] @ p.normal + p.offset) for p in snap_planes]), 0)
+    assert on_plane.max() < 1e-9
+    # and the snapped floor is flatter than the noisy one
+    floor = labels == FLOOR
+    assert np.std(snapped.vertices[floor, 2]) < 0.6 * np.std(mesh.vertices[floor, 2])
+    assert report["moved_per_class"]["floor"] > 0 and report["moved_per_class"]["wall"] > 0
+    with pytest.raises(ValueError, match="tolerance"):
+        snap_to_planes(mesh, snap_planes, 0.0)
+
+
+def test_floorplan_files_are_written_atomically(tmp_path):
+    from atlasgs_ns.structure_export.floorplan import write_floorplan
+
+    _, mesh, planes = labelled_room()
+    s = build_structure(mesh, planes, np.array([[0.0, 0.0, 1.5], [1.0, 0.5, 1.5]]), CLASSES)
+    svg, png = write_floorplan(s, tmp_path)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = svg.read_text()
+    assert text.lstrip().startswith("<?xml") and "<svg" in text
+    from atlasgs_ns.structure_export.floorplan import _scale_bar_length
+
+    assert [_scale_bar_length(s) for s in (0.4, 5.6, 12.0, 30.0)] == [0.1, 1.0, 2.0, 5.0]  # a fifth, rounded
+    assert not list(tmp_path.glob(".*tmp"))
+    before = png.read_bytes()
+    with pytest.raises(FileExistsError, match="overwrite"):
+        write_floorplan(s, tmp_path)
+    assert png.read_bytes() == before
+
+
+def test_generator_wall_segments_match_the_walls_of_its_mesh(tmp_path):
+    from atlasgs_ns.data.synth.writer import planes_record, write_gt_mesh
+    from atlasgs_ns.eval.structure_truth import read_structure_truth, walls_from_mesh
+
+    world = WorldTransform.random(np.random.default_rng(5))
+    geo = make_room(np.random.default_rng(2))
+    (tmp_path / "gt").mkdir()
+    write_gt_mesh(tmp_path / "gt", geo, world)
+    record = planes_record(geo, world)
+    (tmp_path / "gt" / "planes.json").write_text(json.dumps(record))
+    truth = read_structure_truth(tmp_path)
+    assert truth.walls_source == "gt/planes.json" and len(truth.walls) == len(geo.floor_polygon)
+    recovered = walls_from_mesh(tmp_path, truth.gravity, truth.floor_offset)
+    assert len(recovered) == len(truth.walls)
+    for wall in truth.walls:
+        twin = max(recovered, key=lambda w: w.normal @ wall.normal)
+        assert twin.normal @ wall.normal > 1 - 1e-6 and abs(twin.offset - wall.offset) < 1e-4
+        assert abs(twin.length - wall.length) < 1e-4 and np.linalg.norm(twin.midpoint - wall.midpoint) < 1e-4
+
+
+# ---------------------------------------------------------------------------------------- evaluation
+
+def _box_scene(make_tiny_scene) -> Path:
+    """The tiny scene's box room (walls x, y = +-2, floor 0, ceiling 2.5, cabinet) with structure truth."""
+    from scene_factory import CABINET_MAX, CABINET_MIN, ROOM_MAX, ROOM_MIN
+
+    scene = make_tiny_scene(n_images=4, hw=(48, 64))
+    gt = scene / "gt"
+    (gt / "semantics").mkdir(parents=True)
+    for f in (scene / "semantics").iterdir():  # the tiny scene's labels are exact: they are the truth too
+        (gt / "semantics" / f.name).write_bytes(f.read_bytes())
+    room = box_mesh(ROOM_MIN, ROOM_MAX, cell=0.25, inward=True)
+    normals = room.face_normals()
+    labels = np.where(normals[:, 2] > 0.5, FLOOR, np.where(normals[:, 2] < -0.5, CEILING, WALL))
+    cabinet = box_mesh(CABINET_MIN, CABINET_MAX, cell=0.1)
+    centre = cabinet.vertices[cabinet.faces].mean(1)  # drop its back and bottom: they lie on the wall and floor
+    cabinet = cabinet.select_faces((centre[:, 1] < ROOM_MAX[1] - 1e-6) & (centre[:, 2] > 1e-6))
+    mesh = concatenate_meshes([room, cabinet])
+    write_mesh(gt / "mesh.ply", mesh)
+    np.save(gt / "face_labels.npy", np.concatenate([labels, np.zeros(cabinet.num_faces, int)]).astype(np.uint8))
+    (gt / "planes.json").write_text(json.dumps({
+        "gravity": [0, 0, 1], "floor_offset": 0.0, "ceiling_offset": 2.5,
+        "wall_normals": [[1.0, 0, 0], [0, 1.0, 0]]}))
+    return scene
+
+
+def _export_of(mesh: TriangleMesh, labels: np.ndarray, planes: PlaneEstimate, out: Path) -> Path:
+    vertex_labels = np.zeros(mesh.num_vertices, int)
+    vertex_labels[mesh.faces.ravel()] = np.repeat(labels, 3)
+    semantic = TriangleMesh(mesh.vertices, mesh.faces, None, np.eye(4)[vertex_labels])
+    out.mkdir(parents=True, exist_ok=True)
+    s = build_structure(semantic, planes, np.array([[0.0, 0.0, 1.2]]), CLASSES)
+    (out / "structure.json").write_text(json.dumps(s))
+    write_mesh(out / "mesh.ply", semantic, overwrite=True, class_names=CLASSES)
+    return out
+
+
+def test_eval_structure_scores_known_errors(make_tiny_scene, tmp_path):
+    from atlasgs_ns.eval.eval_structure import evaluate_structure
+
+    scene = _box_scene(make_tiny_scene)
+    gt = read_mesh(scene / "gt" / "mesh.ply")
+    labels = np.load(scene / "gt" / "face_labels.npy")
+    exact = evaluate_structure(_export_of(gt, labels, PlaneEstimate(np.array([0, 0, 1.0]), 0.0, 2.5), tmp_path / "a"),
+                               scene)
+    assert exact["gravity_error_deg"] < 1e-6 and abs(exact["floor_height_error_m"]) < 1e-9
+    assert exact["wall_segment_error"]["matched"] == 4 and exact["wall_segment_error"]["max_abs_offset_m"] < 1e-6
+    assert all(d["error_deg"] < 1e-6 for d in exact["wall_directions"])
+    assert all(v == pytest.approx(100.0) for v in exact["labels_3d"]["accuracy_pct"].values())
+    assert exact["labels_in_views"]["pseudo_labels_pct"]["floor"] == pytest.approx(100.0)
+    assert exact["labels_in_views"]["mesh_labels_pct"]["wall"] > 95.0
+    # tilt gravity by 0.5 deg, raise the floor by 1.5 cm, lower the ceiling by 1 cm, move the x = 2 wall in
+    # by 3 cm, and call the floor "other": each shows up in its own metric
+    tilt = math.radians(0.5)
+    g = np.array([math.sin(tilt), 0.0, math.cos(tilt)])
+    moved = gt.vertices.copy()
+    moved[np.isclose(moved[:, 0], 2.0) & ~np.isin(np.arange(len(moved)), gt.faces[labels != WALL].ravel())] -= [0.03, 0, 0]
+    wrong = np.where(labels == FLOOR, OTHER, labels)
+    run = _export_of(TriangleMesh(moved, gt.faces), wrong, PlaneEstimate(g, -0.015, 2.49), tmp_path / "b")
+    m = evaluate_structure(run, scene)
+    assert m["gravity_error_deg"] == pytest.approx(0.5, abs=1e-6)
+    assert m["floor_height_error_m"] == pytest.approx(0.015, abs=2e-3)  # at the mean camera (0.5 deg tilt)
+    assert m["ceiling_height_error_m"] == pytest.approx(-0.01, abs=2e-3)
+    x_wall = [w for w in m["walls"] if w["pred_index"] is not None and
+              abs(json.loads((run / "structure.json").read_text())["wall_segments"][w["pred_index"]]["normal"][0]) > 0.9]
+    assert sorted(round(w["offset_error_m"], 3) for w in x_wall) == [0.0, 0.03]
+    assert m["labels_3d"]["accuracy_pct"]["floor"] == pytest.approx(0.0)
+
+
+def test_eval_structure_bad_inputs_are_one_clear_line(make_tiny_scene, tmp_path, capsys):
+    from atlasgs_ns.eval.eval_structure import main
+
+    scene = _box_scene(make_tiny_scene)
+    gt = read_mesh(scene / "gt" / "mesh.ply")
+    run = _export_of(gt, np.load(scene / "gt" / "face_labels.npy"), PlaneEstimate(np.array([0, 0, 1.0]), 0.0, 2.5),
+                     tmp_path / "run")
+    assert main(["--run-dir", str(run), "--scene", str(scene)]) == 0
+    assert "gravity error" in capsys.readouterr().out and (run / "eval_structure.json").is_file()
+    assert main(["--run-dir", str(run), "--scene", str(scene)]) == 2  # no silent overwrite
+    assert "exists" in capsys.readouterr().err
+    bare = make_tiny_scene()
+    assert main(["--run-dir", str(run), "--scene", str(bare), "--overwrite"]) == 2
+    err = capsys.readouterr().err
+    assert "gt/planes.json: missing; this scene has no structure ground truth" in err and len(err.splitlines()) == 1
+    write_mesh(run / "mesh.ply", TriangleMesh(gt.vertices, gt.faces), overwrite=True)  # a plain mesh
+    assert main(["--run-dir", str(run), "--scene", str(scene), "--overwrite"]) == 2
+    assert "no class probabilities" in capsys.readouterr().err
+    (run / "structure.json").unlink()
+    assert main(["--run-dir", str(run), "--scene", str(scene), "--overwrite"]) == 2
+    assert "structure.json: not found" in capsys.readouterr().err
+
+
+def test_export_refuses_snapping_without_the_semantic_mesh(tmp_path, capsys):
+    from atlasgs_ns.export.mesh_export import ExportAtlasGSMesh
+
+    export = ExportAtlasGSMesh(load_config=tmp_path / "config.yml", output_dir=tmp_path / "out",
+                               semantic_mesh=False, snap_to_planes=True)
+    with pytest.raises(SystemExit) as exit_info:
+        export.main()
+    assert exit_info.value.code == 2
+    assert "--snap-to-planes needs the semantic mesh" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_models_without_plane_indicators_export_plain_meshes():
+    from types import SimpleNamespace
+
+    from atlasgs_ns.structure_export.export_step import learned_planes
+
+    splatfacto_like = SimpleNamespace(model=SimpleNamespace(), datamanager=None)
+    assert learned_planes(splatfacto_like) is None
