@@ -89,8 +89,9 @@ def test_demo_silences_only_the_known_third_party_notices():
     assert all(f.split(":")[0] == "ignore" and len(f.split(":")) >= 4 and f.split(":")[3] for f in filters.split(","))
     code = "\n".join([
         "import warnings",
+        "from pathlib import Path",
         "from atlasgs_ns.data import contract",
-        "contract.warn_missing_folder(contract.Path('scene') / 'depth_priors')",  # the plugin's own
+        "contract.warn_missing_folder(Path('scene') / 'depth_priors')",  # the plugin's own
         "warnings.warn('LPIPS is unavailable and will not be reported (OSError: offline)')",
         "warnings.warn_explicit('`torch.jit.script` is deprecated.', FutureWarning, 'x.py', 1, module='torch.jit._script')",
     ])
