@@ -339,6 +339,26 @@ def test_eval_structure_scores_known_errors(make_tiny_scene, tmp_path):
     assert m["labels_3d"]["accuracy_pct"]["floor"] == pytest.approx(0.0)
 
 
+def test_eval_structure_counts_the_directions_the_cameras_see(make_tiny_scene, tmp_path):
+    """A true direction that no wall of the true mesh has (45 deg) is seen by no camera: it stays in the
+    one-to-one match but not among the seen directions; the box's two directions are seen, at most their
+    whole wall area (two 4 x 2.5 m walls each)."""
+    from atlasgs_ns.eval.eval_structure import SEEN_AREA_M2, evaluate_structure
+
+    scene = _box_scene(make_tiny_scene)
+    planes = json.loads((scene / "gt" / "planes.json").read_text())
+    planes["wall_normals"].append([math.sqrt(0.5), math.sqrt(0.5), 0.0])
+    (scene / "gt" / "planes.json").write_text(json.dumps(planes))
+    gt = read_mesh(scene / "gt" / "mesh.ply")
+    labels = np.load(scene / "gt" / "face_labels.npy")
+    m = evaluate_structure(_export_of(gt, labels, PlaneEstimate(np.array([0, 0, 1.0]), 0.0, 2.5), tmp_path / "a"), scene)
+    seen = [d["seen_area_m2"] for d in m["wall_directions"]]
+    assert SEEN_AREA_M2 <= seen[0] <= 20.0 + 1e-6 and SEEN_AREA_M2 <= seen[1] <= 20.0 + 1e-6 and seen[2] == 0.0
+    summary = m["wall_direction_error_deg"]
+    assert (summary["true"], summary["exported"], summary["seen"], summary["seen_matched"]) == (3, 2, 2, 2)
+    assert summary["seen_max"] < 1e-6
+
+
 def test_eval_structure_bad_inputs_are_one_clear_line(make_tiny_scene, tmp_path, capsys):
     from atlasgs_ns.eval.eval_structure import main
 

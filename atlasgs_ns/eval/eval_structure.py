@@ -6,7 +6,9 @@ Metrics (all in the frame and units of sparse/0):
 - floor / ceiling: signed height error (exported minus true, along the true up vector) of the exported
   plane at the point of the true plane below (above) the mean camera centre.
 - wall directions: true directions (wall_normals) matched one-to-one to exported ones (Hungarian, on the
-  sign-free angle between their horizontal parts); errors in degrees.
+  sign-free angle between their horizontal parts); errors in degrees. Each true direction also gets the
+  area of its walls that the sparse/0 cameras see (true mesh ray-cast into every view): a direction with
+  less than SEEN_AREA_M2 seen cannot be recovered from the photos, and the summary counts it apart.
 - wall segments: each true wall is matched to the exported segment with a normal within 10 deg whose
   line passes nearest its midpoint (within 0.5 m); offset error = signed distance of the true midpoint
   from the exported plane (positive: the exported wall lies inside the room), and the angle.
@@ -37,9 +39,14 @@ from atlasgs_ns.structure_export.atomic import write_json
 from atlasgs_ns.structure_export.planes import face_probs
 from atlasgs_ns.structure_export.structure import StructureError, read_structure
 
+WALL = 1  # class index of walls (data.contract.CLASS_NAMES)
 MATCH_ANGLE_DEG = 10.0
 MATCH_DISTANCE_M = 0.5
 LABEL_DISTANCE_M = 0.05
+SEEN_AREA_M2 = 1.0
+"""A true wall direction counts as seen when the cameras see at least this much of its walls."""
+SEEN_DIRECTION_DEG = 1.0
+"""A true wall face belongs to the true direction within this angle of its normal."""
 
 
 @dataclass
@@ -154,6 +161,59 @@ def labels_3d(mesh: TriangleMesh, gt: TriangleMesh, gt_labels: np.ndarray) -> di
             "area_beyond_m2": float(mesh.face_areas()[~near].sum()), "distance_m": LABEL_DISTANCE_M}
 
 
+def _sparse_rays(view, hw: tuple) -> np.ndarray:
+    """float32 [H*W, 6] camera-centre / direction rays of a COLMAP view at label-map size hw."""
+    K = view.K * np.array([[hw[1] / view.width], [hw[0] / view.height], [1.0]])
+    R, t = view.world_to_camera[:3, :3], view.world_to_camera[:3, 3]
+    dirs = pixel_rays_camera(K, hw[1], hw[0]) @ R
+    return np.concatenate([np.broadcast_to(-R.T @ t, dirs.shape), dirs], -1).astype(np.float32).reshape(-1, 6)
+
+
+def seen_wall_area(scene: Path, truth: StructureTruth) -> Optional[np.ndarray]:
+    """float [K] area (m^2) of the true wall faces of each true direction that some sparse/0 camera sees
+    (gt/mesh.ply ray-cast at the cameras' own resolution); None without gt/mesh.ply and gt/face_labels.npy."""
+    import open3d as o3d
+
+    from atlasgs_ns.data.colmap_model import read_colmap_model
+
+    mesh_path, labels_path = Path(scene) / "gt" / "mesh.ply", Path(scene) / "gt" / "face_labels.npy"
+    if not (mesh_path.is_file() and labels_path.is_file()) or len(truth.wall_normals) == 0:
+        return None
+    gt = read_mesh(mesh_path)
+    labels = np.load(labels_path)
+    if len(labels) != gt.num_faces:
+        raise TruthError(f"{labels_path}: {len(labels)} labels for the {gt.num_faces} faces of {mesh_path}")
+    raycast = o3d.t.geometry.RaycastingScene()
+    raycast.add_triangles(o3d.core.Tensor(gt.vertices.astype(np.float32)), o3d.core.Tensor(gt.faces.astype(np.uint32)))
+    seen = np.zeros(gt.num_faces, dtype=bool)
+    for view in read_colmap_model(find_sparse_dir(scene)).views:
+        ids = raycast.cast_rays(o3d.core.Tensor(_sparse_rays(view, (view.height, view.width))))["primitive_ids"].numpy()
+        seen[ids[ids != o3d.t.geometry.RaycastingScene.INVALID_ID].astype(np.int64)] = True
+    walls = seen & (labels == WALL)
+    up = truth.gravity
+    flat = gt.face_normals()[walls] - np.outer(gt.face_normals()[walls] @ up, up)
+    flat /= np.maximum(np.linalg.norm(flat, axis=1, keepdims=True), 1e-12)
+    true_flat = np.stack([_horizontal(t, up) for t in truth.wall_normals])
+    cos = np.abs(flat @ true_flat.T)  # [faces, K], sign-free
+    nearest = cos.argmax(1)
+    member = cos[np.arange(len(flat)), nearest] >= np.cos(np.radians(SEEN_DIRECTION_DEG))
+    area = gt.face_areas()[walls]
+    return np.bincount(nearest[member], weights=area[member], minlength=len(truth.wall_normals)).astype(np.float64)
+
+
+def direction_summary(matches: List[dict], seen: Optional[np.ndarray], exported: int) -> dict:
+    """Max / mean matched error over all true directions, and over the seen ones (seen area >= SEEN_AREA_M2)."""
+    errors = [m["error_deg"] for m in matches if m["error_deg"] is not None]
+    out = {"max": max(errors) if errors else None, "mean": float(np.mean(errors)) if errors else None,
+           "true": len(matches), "exported": exported}
+    if seen is not None:
+        seen_idx = [i for i in range(len(matches)) if seen[i] >= SEEN_AREA_M2]
+        seen_errors = [matches[i]["error_deg"] for i in seen_idx if matches[i]["error_deg"] is not None]
+        out.update({"seen": len(seen_idx), "seen_matched": len(seen_errors),
+                    "seen_max": max(seen_errors) if seen_errors else None, "seen_area_min_m2": SEEN_AREA_M2})
+    return out
+
+
 def labels_in_views(mesh: TriangleMesh, scene: Path) -> dict:
     """Mesh labels ray-cast into the sparse/0 cameras vs gt/semantics/, and the pseudo-labels semantics/
     on the same pixels (those the mesh covers)."""
@@ -183,10 +243,7 @@ def labels_in_views(mesh: TriangleMesh, scene: Path) -> dict:
             from atlasgs_ns.data.resize import resize_labels
 
             given = resize_labels(given, truth.shape)
-        K = view.K * np.array([[hw[1] / view.width], [hw[0] / view.height], [1.0]])
-        R, t = view.world_to_camera[:3, :3], view.world_to_camera[:3, 3]
-        dirs = pixel_rays_camera(K, hw[1], hw[0]) @ R
-        rays = np.concatenate([np.broadcast_to(-R.T @ t, dirs.shape), dirs], -1).astype(np.float32)
+        rays = _sparse_rays(view, hw).reshape(hw[0], hw[1], 6)
         ids = raycast.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy().astype(np.int64)
         hit = ids != o3d.t.geometry.RaycastingScene.INVALID_ID
         rendered = np.where(hit, face_labels[np.where(hit, ids, 0)], 0)
@@ -222,10 +279,11 @@ def evaluate_structure(run_dir: Path, scene: Path) -> dict:
             out[f"{kind}_mesh_fit_height_error_m"] = plane_height_error(n, value, truth.gravity, true_value, centre, kind)
     pred_dirs = np.asarray([d["normal"] for d in structure["wall_directions"]], dtype=np.float64).reshape(-1, 3)
     out["wall_directions"] = match_directions(pred_dirs, truth.wall_normals, truth.gravity)
-    errors = [m["error_deg"] for m in out["wall_directions"] if m["error_deg"] is not None]
-    out["wall_direction_error_deg"] = {"max": max(errors) if errors else None,
-                                       "mean": float(np.mean(errors)) if errors else None,
-                                       "true": len(truth.wall_normals), "exported": len(pred_dirs)}
+    seen = seen_wall_area(Path(scene), truth)
+    if seen is not None:
+        for match in out["wall_directions"]:
+            match["seen_area_m2"] = float(seen[match["true_index"]])
+    out["wall_direction_error_deg"] = direction_summary(out["wall_directions"], seen, len(pred_dirs))
     out["walls"] = match_walls(structure, truth)
     offsets = [abs(w["offset_error_m"]) for w in out["walls"] if w["pred_index"] is not None]
     out["wall_segment_error"] = {"source": truth.walls_source, "true": len(truth.walls), "matched": len(offsets),
@@ -249,6 +307,11 @@ def format_table(m: dict) -> str:
     wd = m["wall_direction_error_deg"]
     lines.append(f"wall directions        {wd['true']} true, {wd['exported']} exported; matched errors (deg): "
                  + ", ".join("n/a" if d["error_deg"] is None else f"{d['error_deg']:.2f}" for d in m["wall_directions"]))
+    if "seen" in wd:
+        seen_max = "n/a" if wd["seen_max"] is None else f"{wd['seen_max']:.2f}"
+        lines.append(f"  seen by the cameras   {wd['seen']} of them (>= {wd['seen_area_min_m2']:g} m^2 of wall seen), "
+                     f"{wd['seen_matched']} matched, max error {seen_max} deg; seen m^2: "
+                     + ", ".join(f"{d['seen_area_m2']:.1f}" for d in m["wall_directions"]))
     ws = m["wall_segment_error"]
     lines.append(f"wall segments          {ws['matched']}/{ws['true']} true walls matched ({ws['exported']} exported); "
                  f"offset errors (cm): " + ", ".join("n/a" if w["pred_index"] is None else f"{w['offset_error_m'] * 100:+.1f}"
