@@ -158,6 +158,78 @@ def test_wall_segments_of_a_rotated_room(noise):
         assert seg.inlier_area == pytest.approx(length * geo.ceiling_height, rel=0.12)
 
 
+def _wall_grid(relief: float, depth_noise: float = 0.0, step: float = 0.01, width: float = 3.0,
+               height: float = 2.5, seed: int = 0) -> TriangleMesh:
+    """A wall-labelled wall in the plane x = 0 (y in [0, width], z in [0, height]) tessellated at `step`,
+    every other vertex pushed out by `relief` (a checkerboard: every triangle tilted 55 deg off the wall at
+    relief = step) and every vertex moved along x by uniform noise of +-depth_noise."""
+    ny, nz = int(round(width / step)) + 1, int(round(height / step)) + 1
+    j, k = np.meshgrid(np.arange(ny), np.arange(nz), indexing="ij")
+    x = relief * ((j + k) % 2) + np.random.default_rng(seed).uniform(-depth_noise, depth_noise, j.shape)
+    vertices = np.stack([x, j * step, k * step], -1).reshape(-1, 3)
+    idx = (j * nz + k)[:-1, :-1].ravel()
+    faces = np.concatenate([np.stack([idx, idx + nz, idx + 1], 1), np.stack([idx + 1, idx + nz, idx + nz + 1], 1)])
+    return TriangleMesh(vertices, faces, None, np.tile([0.0, 1.0, 0.0, 0.0], (len(vertices), 1)))
+
+
+def test_a_wall_of_tilted_triangles_is_found_from_its_pooled_surface():
+    """A flat wall whose every TSDF-like triangle is tilted 55 deg (1 cm checkerboard relief): the triangles
+    alone fail the fit's vertical / same-orientation tests, the cells' surface normals pass them."""
+    from atlasgs_ns.structure_export.planes import Faces, faces_of, pool_faces
+
+    mesh = _wall_grid(relief=0.01)
+    raw = faces_of(mesh)
+    assert np.all(np.abs(raw.normals[:, 0]) < 0.6)  # no triangle within 50 deg of the wall's normal
+    inside, up = np.array([1.0, 1.5, 1.2]), np.array([0.0, 0.0, 1.0])
+    unpooled = Faces(raw.labels, raw.normals, raw.areas, raw.centroids, cell=FitConfig().cell)  # marked as pooled
+    assert fit_wall_segments(unpooled, up, inside, FitConfig()) == []
+    cells = pool_faces(mesh, FitConfig())
+    assert len(cells.areas) < len(raw.areas) and cells.areas.sum() == pytest.approx(raw.areas.sum())
+    segments = fit_wall_segments(mesh, up, inside, FitConfig())
+    assert len(segments) == 1
+    wall = segments[0]
+    assert wall.normal[0] > math.cos(math.radians(0.5)) and abs(wall.offset + 0.005) < 0.002  # mid-relief, into the room
+    assert wall.length == pytest.approx(3.0, abs=0.1) and wall.inlier_area == pytest.approx(raw.areas.sum(), rel=0.1)
+
+
+def test_a_thick_wall_is_fitted_through_its_middle():
+    """Wall faces spread uniformly over +-5 cm (thicker than the 3 cm inlier band): its layers join into one
+    segment whose plane runs through the middle of the slab."""
+    mesh = _wall_grid(relief=0.0, depth_noise=0.05, step=0.02, seed=1)
+    segments = fit_wall_segments(mesh, np.array([0.0, 0.0, 1.0]), np.array([1.0, 1.5, 1.2]), FitConfig())
+    assert len(segments) == 1
+    assert abs(segments[0].offset) < 0.01 and segments[0].normal[0] > math.cos(math.radians(1.0))
+
+
+def test_wall_directions_keep_close_buildings_apart_and_parallel_walls_together():
+    """Parallel walls within the merge angle share a direction (area-weighted azimuth); walls 5 deg apart
+    (two buildings at their own yaws) keep their own; support sums to 1."""
+    from atlasgs_ns.structure_export.planes import WallSegment
+    from atlasgs_ns.structure_export.structure import wall_directions_record
+
+    up = np.array([0.0, 0.0, 1.0])
+
+    def wall(azimuth_deg: float, area: float) -> WallSegment:
+        a = math.radians(azimuth_deg)
+        return WallSegment(normal=np.array([math.cos(a), math.sin(a), 0.0]), offset=0.0, inlier_area=area, rms=0.0,
+                           num_cells=1)
+
+    records = wall_directions_record([wall(10.0, 3.0), wall(190.8, 1.0), wall(15.0, 2.0), wall(100.0, 1.0)], up)
+    azimuths = [r["azimuth_deg"] for r in records]
+    assert len(records) == 3 and [r["segments"] for r in records] == [2, 1, 1]
+    assert azimuths[0] == pytest.approx(10.2, abs=0.05)  # (3 x 10 + 1 x 10.8) / 4
+    assert sorted(azimuths[1:]) == pytest.approx([15.0, 100.0], abs=1e-6)
+    assert sum(r["support"] for r in records) == pytest.approx(1.0)
+    assert len(wall_directions_record([wall(10.0, 1.0), wall(15.0, 1.0)], up, merge_deg=6.0)) == 1
+
+
+def test_fit_thresholds_follow_the_voxel():
+    fit = FitConfig().for_voxel(0.03)
+    assert (fit.distance, fit.cell, fit.gap, fit.merge_distance) == pytest.approx((0.09, 0.09, 0.9, 0.3))
+    assert fit.min_area == pytest.approx(1.8) and fit.max_wall_tilt_deg == FitConfig().max_wall_tilt_deg
+    assert FitConfig().for_voxel(0.01) == FitConfig()
+
+
 def test_structure_json_content_and_schema(tmp_path):
     world = WorldTransform.random(np.random.default_rng(11))
     geo, mesh, planes = labelled_room(world=world)

@@ -6,7 +6,9 @@ Metrics (all in the frame and units of sparse/0):
 - floor / ceiling: signed height error (exported minus true, along the true up vector) of the exported
   plane at the point of the true plane below (above) the mean camera centre.
 - wall directions: true directions (wall_normals) matched one-to-one to exported ones (Hungarian, on the
-  sign-free angle between their horizontal parts); errors in degrees. Each true direction also gets the
+  sign-free angle between their horizontal parts); errors in degrees. "recovered": how many true
+  directions pair one-to-one with an exported one within DIRECTION_TOLERANCE_DEG, in the largest pairing
+  that uses only such pairs (the unbounded match above may trade a close pair for the sum). Each true direction also gets the
   area of its walls that the sparse/0 cameras see (true mesh ray-cast into every view): a direction with
   less than SEEN_AREA_M2 seen cannot be recovered from the photos, and the summary counts it apart.
 - wall segments: each true wall is matched to the exported segment with a normal within 10 deg whose
@@ -43,6 +45,8 @@ WALL = 1  # class index of walls (data.contract.CLASS_NAMES)
 MATCH_ANGLE_DEG = 10.0
 MATCH_DISTANCE_M = 0.5
 LABEL_DISTANCE_M = 0.05
+DIRECTION_TOLERANCE_DEG = 2.0
+"""A true wall direction is recovered when an exported one lies within this (one-to-one)."""
 SEEN_AREA_M2 = 1.0
 """A true wall direction counts as seen when the cameras see at least this much of its walls."""
 SEEN_DIRECTION_DEG = 1.0
@@ -80,6 +84,24 @@ def plane_height_error(g_pred: np.ndarray, value_pred: float, g_true: np.ndarray
     sign = 1.0 if kind == "floor" else -1.0
     q = centre - (g_true @ centre + sign * value_true) * g_true  # the true plane: g.p = -sign * d
     return float(-(g_pred @ q + sign * value_pred) / (g_pred @ g_true))
+
+
+def recovered_directions(pred: np.ndarray, true: np.ndarray, up: np.ndarray,
+                         tolerance_deg: float = DIRECTION_TOLERANCE_DEG) -> List[Optional[float]]:
+    """Per true direction, the error of the exported one it is paired with in the largest one-to-one pairing
+    that uses only pairs within tolerance_deg (ties: the smallest total error), or None."""
+    from scipy.optimize import linear_sum_assignment
+
+    if len(pred) == 0 or len(true) == 0:
+        return [None] * len(true)
+    cost = np.array([[angle_deg(_horizontal(t, up), _horizontal(p, up), sign_free=True) for p in pred] for t in true])
+    gated = np.where(cost <= tolerance_deg, cost, 1e6)
+    rows, cols = linear_sum_assignment(gated)
+    out: List[Optional[float]] = [None] * len(true)
+    for r, c in zip(rows, cols):
+        if cost[r, c] <= tolerance_deg:
+            out[int(r)] = float(cost[r, c])
+    return out
 
 
 def match_directions(pred: np.ndarray, true: np.ndarray, up: np.ndarray) -> List[dict]:
@@ -284,6 +306,11 @@ def evaluate_structure(run_dir: Path, scene: Path) -> dict:
         for match in out["wall_directions"]:
             match["seen_area_m2"] = float(seen[match["true_index"]])
     out["wall_direction_error_deg"] = direction_summary(out["wall_directions"], seen, len(pred_dirs))
+    recovered = recovered_directions(pred_dirs, truth.wall_normals, truth.gravity)
+    out["wall_direction_error_deg"].update({"recovered": sum(e is not None for e in recovered),
+                                            "recovered_tolerance_deg": DIRECTION_TOLERANCE_DEG})
+    for match, error in zip(out["wall_directions"], recovered):
+        match["recovered_error_deg"] = error
     out["walls"] = match_walls(structure, truth)
     offsets = [abs(w["offset_error_m"]) for w in out["walls"] if w["pred_index"] is not None]
     out["wall_segment_error"] = {"source": truth.walls_source, "true": len(truth.walls), "matched": len(offsets),
@@ -307,6 +334,9 @@ def format_table(m: dict) -> str:
     wd = m["wall_direction_error_deg"]
     lines.append(f"wall directions        {wd['true']} true, {wd['exported']} exported; matched errors (deg): "
                  + ", ".join("n/a" if d["error_deg"] is None else f"{d['error_deg']:.2f}" for d in m["wall_directions"]))
+    if "recovered" in wd:
+        lines.append(f"  recovered             {wd['recovered']} of {wd['true']} within {wd['recovered_tolerance_deg']:g} deg "
+                     "(one-to-one, only pairs within it)")
     if "seen" in wd:
         seen_max = "n/a" if wd["seen_max"] is None else f"{wd['seen_max']:.2f}"
         lines.append(f"  seen by the cameras   {wd['seen']} of them (>= {wd['seen_area_min_m2']:g} m^2 of wall seen), "

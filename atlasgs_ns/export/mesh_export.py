@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple
@@ -91,8 +92,9 @@ class ExportAtlasGSMesh:
     (needs the semantic mesh; the report is in structure.json, 'snapping')."""
     snap_tolerance: float = 0.02
     """Largest distance (scene units) a vertex is moved by --snap-to-planes."""
-    wall_fit_distance: float = 0.03
-    """RANSAC inlier distance (scene units) of the wall, floor and ceiling plane fits of structure.json."""
+    wall_fit_distance: Optional[float] = None
+    """RANSAC inlier distance (scene units) of the wall, floor and ceiling plane fits of structure.json
+    (default: 3 voxels, 3 cm indoors; the fits' cells, gaps and smallest wall area follow the voxel alike)."""
     overwrite: bool = False
 
     def main(self) -> None:
@@ -111,7 +113,7 @@ class ExportAtlasGSMesh:
         from atlasgs_ns.structure_export import export_step
 
         check_positive(voxel_size=self.voxel_size, depth_trunc=self.depth_trunc, sdf_trunc=self.sdf_trunc,
-                       sky_radius=self.sky_radius)
+                       sky_radius=self.sky_radius, wall_fit_distance=self.wall_fit_distance)
         mesh_path = self.output_dir / "mesh.ply"
         outputs = [mesh_path] + ([self.output_dir / f for f in export_step.STRUCTURE_FILES] if self.semantic_mesh else [])
         for path in outputs:
@@ -173,7 +175,7 @@ class ExportAtlasGSMesh:
         if with_semantics:
             mesh, structure_files = export_step.structure_step(
                 mesh, frames, planes, self.output_dir, self.overwrite,
-                self.snap_tolerance if self.snap_to_planes else None, FitConfig(distance=self.wall_fit_distance),
+                self.snap_tolerance if self.snap_to_planes else None, self._fit_config(voxel_size),
                 {"config": str(self.load_config), "mesh": mesh_path.name}, CONSOLE.print)
         write_mesh(mesh_path, mesh, overwrite=self.overwrite, class_names=CLASS_NAMES if with_semantics else None)
         info = {"mesh": str(mesh_path), "vertices": mesh.num_vertices, "faces": mesh.num_faces,
@@ -186,6 +188,10 @@ class ExportAtlasGSMesh:
                 "config": str(self.load_config), "frame": "original COLMAP (sparse/0) world frame"}
         replace_atomically(self.output_dir / "export.json", json.dumps(info, indent=2).encode("utf-8"))
         CONSOLE.print(f"[bold green]Wrote {mesh_path} ({mesh.num_faces} faces)")
+
+    def _fit_config(self, voxel_size: float) -> FitConfig:
+        fit = FitConfig().for_voxel(voxel_size)
+        return fit if self.wall_fit_distance is None else dataclasses.replace(fit, distance=self.wall_fit_distance)
 
     @staticmethod
     def _scene_kind(pipeline) -> str:

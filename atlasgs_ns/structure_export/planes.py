@@ -1,6 +1,10 @@
 """Planes fitted to the class-labelled faces of a semantic mesh: wall segments, and the floor and ceiling.
 
-Faces stand for their centroids, weighted by area where it matters (areas, RMS). Wall segments come
+The faces are first pooled into cells (`pool_faces`): per cell and class the area-weighted centroid and the
+area, with the cell's normal estimated from the neighbouring cells (PCA over a KD-tree neighbourhood), so that a fit
+sees the surface at the scale of a few voxels rather than single TSDF triangles, whose normals scatter on a
+rough surface (the crumpled cut-corner wall of a 600-step small-scene run: about a third of its area within
+30 deg of the wall's normal). Cells stand for their centroids, weighted by area. Wall segments come
 from repeated robust plane fits (`atlanta.ransac.fit_plane_ransac`: open3d's `segment_plane` plus a
 least-squares refit) on the near-vertical wall faces; each plane's inliers are split into runs along the
 wall where they leave a gap, so two collinear walls stay two segments. A plane is n.p + d = 0, |n| = 1.
@@ -9,11 +13,12 @@ wall where they leave a gap, so two collinear walls stay two segments. A plane i
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import List, Optional
 
 import numpy as np
 from jaxtyping import Bool, Float
+from scipy.spatial import cKDTree
 
 from atlasgs_ns.atlanta.ransac import fit_plane_ransac
 from atlasgs_ns.fusion.mesh import TriangleMesh
@@ -21,12 +26,22 @@ from atlasgs_ns.fusion.mesh import TriangleMesh
 OTHER, WALL, FLOOR, CEILING = 0, 1, 2, 3
 
 
+REFERENCE_VOXEL = 0.01
+"""The TSDF voxel (metres) the lengths of FitConfig() are written for: the indoor export's default."""
+
+
 @dataclass
 class FitConfig:
-    """Thresholds of the plane fits (metres and degrees)."""
+    """Thresholds of the plane fits (metres and degrees), for a mesh fused at REFERENCE_VOXEL; `for_voxel`
+    scales the lengths (and areas) to another voxel."""
 
     distance: float = 0.03
     """RANSAC inlier distance."""
+    cell: float = 0.03
+    """Size of the cells the faces are pooled into."""
+    normal_radius_cells: float = 4.0
+    max_normal_neighbours: int = 40
+    """A cell's normal: PCA of the cells of its class within normal_radius_cells cells (at most this many)."""
     max_wall_tilt_deg: float = 10.0
     """Walls: plane normal within this of horizontal (faces: within 2x this)."""
     max_horizontal_tilt_deg: float = 10.0
@@ -46,7 +61,23 @@ class FitConfig:
     """RANSAC hypotheses are scored on at most this many faces of the pool (inliers: all of them)."""
     patience: int = 6
     """Stop after this many plane fits in a row that yield no segment."""
+    refine_iterations: int = 3
+    refine_band: float = 2.0
+    """Each RANSAC plane is refitted (area-weighted least squares) this often to the cells within refine_band x
+    distance of it before its inliers are taken: the plane moves to the middle of a surface thicker than the
+    inlier band instead of staying on the slice the hypothesis cut (urban-small: 8 of 14 facade directions
+    within 2 deg against 6 without)."""
+    direction_merge_deg: float = 3.0
+    """Wall segments whose azimuths lie within this of a wall direction's count towards it (structure.json
+    'wall_directions'); the rest start directions of their own."""
     seed: int = 0
+
+    def for_voxel(self, voxel: float) -> "FitConfig":
+        """These thresholds for a mesh fused at `voxel`: lengths scaled by voxel / REFERENCE_VOXEL, areas by
+        its square (a city block's 2.8 cm voxels: 8.4 cm inlier band and cells, 0.84 m gaps, 1.6 m^2 walls)."""
+        k = voxel / REFERENCE_VOXEL
+        return replace(self, distance=self.distance * k, cell=self.cell * k, gap=self.gap * k,
+                       merge_distance=self.merge_distance * k, min_area=self.min_area * k * k)
 
 
 @dataclass
@@ -55,7 +86,7 @@ class FittedPlane:
     offset: float
     inlier_area: float
     rms: float
-    num_faces: int
+    num_cells: int
 
 
 @dataclass
@@ -85,13 +116,15 @@ class WallSegment(FittedPlane):
 
 @dataclass
 class Faces:
-    """What the fits need of a semantic mesh, computed once: per face [F] label, unit normal [F, 3],
-    area [F] and centroid [F, 3]."""
+    """What the fits need of a semantic mesh, computed once: per face (or pooled cell) [F] label, unit
+    normal [F, 3], area [F] and centroid [F, 3]."""
 
     labels: np.ndarray
     normals: np.ndarray
     areas: np.ndarray
     centroids: np.ndarray
+    cell: float = 0.0
+    """0 for the mesh's own faces; else the size of the cells they were pooled into."""
 
 
 def faces_of(mesh) -> Faces:
@@ -103,6 +136,64 @@ def faces_of(mesh) -> Faces:
     norm = np.linalg.norm(cross, axis=1)
     normals = np.divide(cross, norm[:, None], out=np.zeros_like(cross), where=norm[:, None] > 0)
     return Faces(face_probs(mesh).argmax(axis=1), normals, 0.5 * norm, tri.mean(axis=1))
+
+
+def pool_faces(mesh, config: FitConfig = FitConfig()) -> Faces:
+    """The faces (of a TriangleMesh or Faces) pooled into cells of config.cell per class and rough
+    orientation: area-weighted centroid, summed area, and a PCA normal over the neighbouring cells of the class. Faces already pooled
+    at that size pass through."""
+    faces = faces_of(mesh)
+    if faces.cell == config.cell:
+        return faces
+    keep = faces.areas > 0
+    centroids, areas, labels = faces.centroids[keep], faces.areas[keep], faces.labels[keep].astype(np.int64)
+    ijk = np.floor((centroids - centroids.min(0)) / config.cell).astype(np.int64)
+    dims = ijk.max(0) + 1
+    # faces of one class but of clearly different orientation (two walls at a corner) get cells of their own:
+    # the normal rounded to one of 26 directions (within about 50 deg of each other)
+    rounded = np.clip(np.rint(1.5 * faces.normals[keep]), -1, 1).astype(np.int64) + 1
+    orientation = (rounded[:, 0] * 3 + rounded[:, 1]) * 3 + rounded[:, 2]
+    classes = labels.max(initial=0) + 1
+    key = (((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]) * 27 + orientation) * classes + labels
+    uniq, inverse = np.unique(key, return_inverse=True)
+    area = np.bincount(inverse, weights=areas)
+    centre = np.stack([np.bincount(inverse, weights=areas * centroids[:, k]) for k in range(3)], 1) / area[:, None]
+    cell_labels = (uniq % classes).astype(np.int64)
+    cell_groups = uniq % (27 * classes)  # class and rough orientation: a PCA neighbourhood stays on one wall
+    mean_normals = np.stack([np.bincount(inverse, weights=areas * faces.normals[keep][:, k]) for k in range(3)], 1)
+    mean_normals /= np.maximum(np.linalg.norm(mean_normals, axis=1, keepdims=True), 1e-12)
+    normals = mean_normals.copy()
+    for group in np.unique(cell_groups):
+        members = np.nonzero(cell_groups == group)[0]
+        normals[members] = _pca_normals(centre[members], mean_normals[members], config)
+    return Faces(cell_labels, normals, area, centre, config.cell)
+
+
+def _pca_normals(points: Float[np.ndarray, "n 3"], fallback: Float[np.ndarray, "n 3"], config: FitConfig,
+                 chunk: int = 65536) -> Float[np.ndarray, "n 3"]:
+    """Per point, the least-variance axis of its neighbours within normal_radius_cells cells (at most
+    max_normal_neighbours), on the side of `fallback`; `fallback` where fewer than 3 neighbours (a mesh
+    coarser than the cells)."""
+    tree = cKDTree(points)
+    out = np.array(fallback, dtype=np.float64, copy=True)
+    k = min(config.max_normal_neighbours, len(points))
+    for start in range(0, len(points), chunk):
+        rows = slice(start, min(start + chunk, len(points)))
+        dist, idx = tree.query(points[rows], k=k, distance_upper_bound=config.normal_radius_cells * config.cell)
+        dist, idx = dist.reshape(len(dist), -1), idx.reshape(len(idx), -1)
+        valid = np.isfinite(dist)
+        count = valid.sum(1)
+        nb = points[np.where(valid, idx, 0)] * valid[..., None]
+        mean = nb.sum(1) / np.maximum(count, 1)[:, None]
+        centred = (nb - mean[:, None]) * valid[..., None]
+        cov = np.einsum("nki,nkj->nij", centred, centred)
+        axis = np.linalg.eigh(cov)[1][:, :, 0]
+        axis *= np.where(np.sum(axis * out[rows], axis=1) < 0, -1.0, 1.0)[:, None]
+        enough = count >= 3
+        block = out[rows]
+        block[enough] = axis[enough]
+        out[rows] = block
+    return out
 
 
 def face_probs(mesh: TriangleMesh) -> Float[np.ndarray, "f c"]:
@@ -129,7 +220,7 @@ def fit_class_plane(mesh, label: int, gravity: np.ndarray, config: FitConfig = F
     """The dominant horizontal plane of the faces (TriangleMesh or Faces) labelled `label` (floor or ceiling), normal along
     +gravity; None with too few such faces."""
     g = np.asarray(gravity, dtype=np.float64)
-    faces = faces_of(mesh)
+    faces = pool_faces(mesh, config)
     labels, normals, areas = faces.labels, faces.normals, faces.areas
     cos_max = math.cos(math.radians(2 * config.max_horizontal_tilt_deg))
     keep = (labels == label) & (np.abs(normals @ g) >= cos_max) & (areas > 0)
@@ -173,7 +264,7 @@ def fit_wall_segments(mesh, gravity: np.ndarray, inside: Optional[np.ndarray] = 
     """
     g = np.asarray(gravity, dtype=np.float64)
     g = g / np.linalg.norm(g)
-    faces = faces_of(mesh)
+    faces = pool_faces(mesh, config)
     labels, normals, areas = faces.labels, faces.normals, faces.areas
     sin_max = math.sin(math.radians(2 * config.max_wall_tilt_deg))
     keep = (labels == WALL) & (np.abs(normals @ g) <= sin_max) & (areas > 0)
@@ -191,6 +282,12 @@ def fit_wall_segments(mesh, gravity: np.ndarray, inside: Optional[np.ndarray] = 
             break
         pool = np.nonzero(free)[0]
         normal, offset = _ransac(points[pool], config, rng, config.seed + attempt)
+        for _ in range(config.refine_iterations):
+            band = pool[(np.abs(points[pool] @ normal + offset) <= config.refine_band * config.distance)
+                        & (np.abs(face_normals[pool] @ normal) >= cos_face)]
+            if len(band) < 3:
+                break
+            normal, offset = _weighted_plane(points[band], weights[band], normal)
         near = np.abs(points[pool] @ normal + offset) <= config.distance
         # faces of a neighbouring wall near the corner are close to the plane but face elsewhere: they stay
         members = pool[near & (np.abs(face_normals[pool] @ normal) >= cos_face)]
@@ -247,7 +344,7 @@ def _segment(points: np.ndarray, weights: np.ndarray, g: np.ndarray, inside: Opt
     dist = points @ normal + offset
     lo, hi = np.percentile(t, [0.5, 99.5])
     return WallSegment(normal=normal, offset=offset, inlier_area=float(weights.sum()), rms=_weighted_rms(dist, weights),
-                       num_faces=int(len(points)), along=along, t_range=(float(lo), float(hi)),
+                       num_cells=int(len(points)), along=along, t_range=(float(lo), float(hi)),
                        height_range=(float(h.min()), float(h.max())),
                        tilt_deg=float(math.degrees(math.asin(min(1.0, abs(normal @ g))))))
 

@@ -15,13 +15,14 @@ import numpy as np
 from jaxtyping import Float
 
 from atlasgs_ns.atlanta.frames import PlaneEstimate
-from atlasgs_ns.atlanta.wall_directions import estimate_wall_directions, horizontal_angles_deg, horizontal_basis
+from atlasgs_ns.atlanta.wall_directions import horizontal_angles_deg, horizontal_basis
 from atlasgs_ns.fusion.mesh import TriangleMesh
 from atlasgs_ns.structure_export.planes import (CEILING, FLOOR, WALL, FitConfig, FittedPlane, WallSegment,
-                                                faces_of, fit_class_plane, fit_wall_segments)
+                                                faces_of, fit_class_plane, fit_wall_segments,
+                                                pool_faces)
 
 FORMAT = "atlasgs-structure"
-VERSION = 1
+VERSION = 2  # 2: num_faces -> num_cells (the fits run on pooled cells), wall_directions[].segments
 CONVENTION = ("planes n.p + d = 0 (|n| = 1); floor d_f + up.p = 0 and ceiling d_c - up.p = 0, so the floor lies at "
               "height -d_f and the ceiling at d_c along up; plan coordinates (x, y) of a point p are "
               "((p - origin).x_axis, (p - origin).y_axis); azimuths are angles of horizontal wall normals from "
@@ -86,22 +87,43 @@ def _plane_record(plane: Optional[FittedPlane]) -> Optional[dict]:
     if plane is None:
         return None
     return {"normal": plane.normal.tolist(), "offset": plane.offset, "inlier_area_m2": plane.inlier_area,
-            "rms_m": plane.rms, "num_faces": plane.num_faces}
+            "rms_m": plane.rms, "num_cells": plane.num_cells}
 
 
-def wall_directions_record(segments: Sequence[WallSegment], gravity: np.ndarray) -> List[dict]:
-    """Dominant wall directions of the fitted wall segments: their normals' azimuths, weighted by inlier area
-    (`atlanta.wall_directions.estimate_wall_directions`: histogram peaks and a weighted circular mean).
-    support: share of the segments' inlier area; support_area_m2: that area."""
+def wall_directions_record(segments: Sequence[WallSegment], gravity: np.ndarray,
+                           merge_deg: float = FitConfig.direction_merge_deg) -> List[dict]:
+    """Wall directions of the fitted wall segments, largest support first: each segment, largest first,
+    joins the nearest direction within merge_deg of its azimuth (whose azimuth becomes the area-weighted
+    circular mean of its members) or starts a new one. A room's parallel walls share a direction; the
+    buildings of a block, each at its own yaw, get their own. support: share of the segments' inlier area;
+    support_area_m2: that area."""
     if not segments:
         return []
-    areas = np.array([s.inlier_area for s in segments])
-    weights = np.zeros((len(segments), 4))
-    weights[:, WALL] = areas / areas.max()
-    found = estimate_wall_directions(np.stack([s.normal for s in segments]), weights, gravity, min_probability=0.0)
-    total = float(areas.sum())
-    return [{"azimuth_deg": float(a), "normal": d.tolist(), "support": float(s), "support_area_m2": float(s) * total}
-            for a, d, s in zip(found.angles_deg, found.directions, found.shares)]
+    g = np.asarray(gravity, dtype=np.float64)
+    basis = horizontal_basis(g)
+    order = sorted(range(len(segments)), key=lambda i: -segments[i].inlier_area)
+    azimuths = horizontal_angles_deg(np.stack([s.normal for s in segments]), g)
+    groups: List[List[int]] = []
+    means: List[float] = []
+    for i in order:
+        gaps = [abs((azimuths[i] - m + 90.0) % 180.0 - 90.0) for m in means]
+        k = int(np.argmin(gaps)) if gaps else -1
+        if k < 0 or gaps[k] > merge_deg:
+            groups.append([i])
+            means.append(float(azimuths[i]))
+            continue
+        groups[k].append(i)
+        doubled = np.radians(2.0 * azimuths[groups[k]])
+        area = np.array([segments[j].inlier_area for j in groups[k]])
+        means[k] = float(np.degrees(np.arctan2(area @ np.sin(doubled), area @ np.cos(doubled))) / 2.0) % 180.0
+    total = float(sum(s.inlier_area for s in segments))
+    records = []
+    for members, azimuth in zip(groups, means):
+        area = float(sum(segments[j].inlier_area for j in members))
+        a = np.radians(azimuth)
+        records.append({"azimuth_deg": azimuth, "normal": (np.cos(a) * basis[0] + np.sin(a) * basis[1]).tolist(),
+                        "support": area / total, "support_area_m2": area, "segments": len(members)})
+    return sorted(records, key=lambda r: -r["support_area_m2"])
 
 
 def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: Float[np.ndarray, "n 3"],
@@ -119,13 +141,14 @@ def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: F
     centres = np.asarray(camera_centres, dtype=np.float64).reshape(-1, 3)
     inside = centres.mean(0) if len(centres) else None
     faces = faces_of(mesh)
-    segments = fit_wall_segments(faces, g, inside, config)
-    floor_fit = fit_class_plane(faces, FLOOR, g, config)
-    ceiling_fit = fit_class_plane(faces, CEILING, g, config)
+    cells = pool_faces(faces, config)
+    segments = fit_wall_segments(cells, g, inside, config)
+    floor_fit = fit_class_plane(cells, FLOOR, g, config)
+    ceiling_fit = fit_class_plane(cells, CEILING, g, config)
     floor_height = None if planes.floor_offset is None else -float(planes.floor_offset)
     ceiling_height = None if planes.ceiling_offset is None else float(planes.ceiling_offset)
     base = floor_height if floor_height is not None else 0.0
-    directions = wall_directions_record(segments, g)
+    directions = wall_directions_record(segments, g, config.direction_merge_deg)
     walls = []
     for seg in segments:
         ends = seg.endpoints(base, g)
@@ -137,7 +160,7 @@ def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: F
         walls.append({"normal": seg.normal.tolist(), "offset": seg.offset, "azimuth_deg": azimuth,
                       "tilt_deg": seg.tilt_deg, "endpoints": ends.tolist(), "endpoints_plan": to_plan(ends, frame).tolist(),
                       "length_m": seg.length, "height_range": list(seg.height_range),
-                      "inlier_area_m2": seg.inlier_area, "rms_m": seg.rms, "num_faces": seg.num_faces,
+                      "inlier_area_m2": seg.inlier_area, "rms_m": seg.rms, "num_cells": seg.num_cells,
                       "direction_index": nearest})
     labels, areas = faces.labels, faces.areas
     floor_faces = labels == FLOOR
@@ -163,8 +186,8 @@ def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: F
         "floor_outline_area_m2": _polygon_area(outline),
         "camera_path_plan": to_plan(centres, frame).tolist(),
         "class_area_m2": {name: float(areas[labels == c].sum()) for c, name in enumerate(class_names)},
-        "fit": {"distance_m": config.distance, "max_wall_tilt_deg": config.max_wall_tilt_deg,
-                "min_area_m2": config.min_area, "gap_m": config.gap},
+        "fit": {"distance_m": config.distance, "cell_m": config.cell, "max_wall_tilt_deg": config.max_wall_tilt_deg,
+                "min_area_m2": config.min_area, "gap_m": config.gap, "direction_merge_deg": config.direction_merge_deg},
     }
 
 
