@@ -59,8 +59,10 @@ class FitConfig:
     iterations: int = 2000
     sample: int = 20000
     """RANSAC hypotheses are scored on at most this many faces of the pool (inliers: all of them)."""
-    patience: int = 6
-    """Stop after this many plane fits in a row that yield no segment."""
+    patience: int = 30
+    """Stop after this many plane fits in a row that yield no segment: on a mesh whose walls are several layers
+    thick, fragments of the big walls' layers win RANSAC many times before a small wall's plane does (the rotated
+    small scene's 1.4 m cut corner: found after 30, not after 16)."""
     refine_iterations: int = 3
     refine_band: float = 2.0
     """Each RANSAC plane is refitted (area-weighted least squares) this often to the cells within refine_band x
