@@ -60,8 +60,22 @@ def horizontal_angles_deg(directions: np.ndarray, gravity: np.ndarray) -> np.nda
     return np.degrees(np.arctan2(d @ b[1], d @ b[0])) % 180.0
 
 
-def _circular_diff_deg(a: np.ndarray, b: float) -> np.ndarray:
+def axial_difference_deg(a, b):
+    """Signed difference a - b of sign-free directions (angles mod 180), in [-90, 90)."""
     return (a - b + 90.0) % 180.0 - 90.0
+
+
+def axial_mean_deg(angles_deg: np.ndarray, weights: np.ndarray) -> float:
+    """Weighted mean of sign-free directions (angles mod 180): circular mean of the doubled angles, in [0, 180)."""
+    doubled = np.radians(2.0 * np.asarray(angles_deg, dtype=np.float64))
+    return float((np.degrees(np.arctan2((weights * np.sin(doubled)).sum(), (weights * np.cos(doubled)).sum())) / 2.0)
+                 % 180.0)
+
+
+def directions_from_angles_deg(angles_deg: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """[K, 3] horizontal unit vectors at angles [K] (degrees) in `basis` [2, 3] (e1, e2)."""
+    rad = np.radians(np.asarray(angles_deg, dtype=np.float64).reshape(-1))
+    return np.cos(rad)[:, None] * basis[0] + np.sin(rad)[:, None] * basis[1]
 
 
 def estimate_wall_directions(
@@ -100,7 +114,7 @@ def estimate_wall_directions(
     bins = int(round(180.0 / bin_deg))
     hist = np.bincount(np.minimum((theta / bin_deg).astype(np.int64), bins - 1), weights=w, minlength=bins)
     offsets = np.arange(bins) * bin_deg
-    kernel = np.exp(-0.5 * (_circular_diff_deg(offsets, 0.0) / smooth_deg) ** 2)
+    kernel = np.exp(-0.5 * (axial_difference_deg(offsets, 0.0) / smooth_deg) ** 2)
     smooth = np.real(np.fft.ifft(np.fft.fft(hist) * np.fft.fft(kernel)))
     total = w.sum()
     centres = (np.arange(bins) + 0.5) * bin_deg
@@ -110,23 +124,20 @@ def estimate_wall_directions(
         peak = centres[int(np.argmax(np.where(available, smooth, -np.inf)))]
         angle = peak
         for _ in range(3):  # weighted circular mean of 2*theta over the peak's members
-            members = np.abs(_circular_diff_deg(theta, angle)) <= min_separation_deg / 2
+            members = np.abs(axial_difference_deg(theta, angle)) <= min_separation_deg / 2
             if not members.any():
                 break
-            doubled = np.radians(2.0 * theta[members])
-            angle = (np.degrees(np.arctan2((w[members] * np.sin(doubled)).sum(),
-                                           (w[members] * np.cos(doubled)).sum())) / 2.0) % 180.0
-        available &= np.abs(_circular_diff_deg(centres, peak)) > min_separation_deg
-        share = float(w[np.abs(_circular_diff_deg(theta, angle)) <= min_separation_deg / 2].sum() / total)
+            angle = axial_mean_deg(theta[members], w[members])
+        available &= np.abs(axial_difference_deg(centres, peak)) > min_separation_deg
+        share = float(w[np.abs(axial_difference_deg(theta, angle)) <= min_separation_deg / 2].sum() / total)
         if share < min_share:
             break
-        if all(abs(_circular_diff_deg(np.array([angle]), a)[0]) > min_separation_deg / 2 for a, _ in found):
+        if all(abs(axial_difference_deg(np.array([angle]), a)[0]) > min_separation_deg / 2 for a, _ in found):
             found.append((angle, share))
     if not found:
         return empty
     angles = np.array([a for a, _ in found])
-    rad = np.radians(angles)
-    directions = np.cos(rad)[:, None] * basis[0] + np.sin(rad)[:, None] * basis[1]
+    directions = directions_from_angles_deg(angles, basis)
     return WallDirections(directions=directions, angles_deg=angles, shares=np.array([s for _, s in found]),
                           basis=basis)
 

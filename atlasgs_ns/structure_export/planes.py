@@ -142,18 +142,19 @@ def faces_of(mesh) -> Faces:
 
 def pool_faces(mesh, config: FitConfig = FitConfig()) -> Faces:
     """The faces (of a TriangleMesh or Faces) pooled into cells of config.cell per class and rough
-    orientation: area-weighted centroid, summed area, and a PCA normal over the neighbouring cells of the class. Faces already pooled
-    at that size pass through."""
+    orientation: area-weighted centroid, summed area, and a PCA normal over the neighbouring cells of the same
+    class and orientation. Faces already pooled at that size pass through."""
     faces = faces_of(mesh)
     if faces.cell == config.cell:
         return faces
     keep = faces.areas > 0
     centroids, areas, labels = faces.centroids[keep], faces.areas[keep], faces.labels[keep].astype(np.int64)
+    face_normals = faces.normals[keep]
     ijk = np.floor((centroids - centroids.min(0)) / config.cell).astype(np.int64)
     dims = ijk.max(0) + 1
     # faces of one class but of clearly different orientation (two walls at a corner) get cells of their own:
     # the normal rounded to one of 26 directions (within about 50 deg of each other)
-    rounded = np.clip(np.rint(1.5 * faces.normals[keep]), -1, 1).astype(np.int64) + 1
+    rounded = np.clip(np.rint(1.5 * face_normals), -1, 1).astype(np.int64) + 1
     orientation = (rounded[:, 0] * 3 + rounded[:, 1]) * 3 + rounded[:, 2]
     classes = labels.max(initial=0) + 1
     key = (((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]) * 27 + orientation) * classes + labels
@@ -162,7 +163,7 @@ def pool_faces(mesh, config: FitConfig = FitConfig()) -> Faces:
     centre = np.stack([np.bincount(inverse, weights=areas * centroids[:, k]) for k in range(3)], 1) / area[:, None]
     cell_labels = (uniq % classes).astype(np.int64)
     cell_groups = uniq % (27 * classes)  # class and rough orientation: a PCA neighbourhood stays on one wall
-    mean_normals = np.stack([np.bincount(inverse, weights=areas * faces.normals[keep][:, k]) for k in range(3)], 1)
+    mean_normals = np.stack([np.bincount(inverse, weights=areas * face_normals[:, k]) for k in range(3)], 1)
     mean_normals /= np.maximum(np.linalg.norm(mean_normals, axis=1, keepdims=True), 1e-12)
     normals = mean_normals.copy()
     for group in np.unique(cell_groups):
@@ -192,9 +193,7 @@ def _pca_normals(points: Float[np.ndarray, "n 3"], fallback: Float[np.ndarray, "
         axis = np.linalg.eigh(cov)[1][:, :, 0]
         axis *= np.where(np.sum(axis * out[rows], axis=1) < 0, -1.0, 1.0)[:, None]
         enough = count >= 3
-        block = out[rows]
-        block[enough] = axis[enough]
-        out[rows] = block
+        out[rows][enough] = axis[enough]  # out[rows] is a view: the rows are written in place
     return out
 
 

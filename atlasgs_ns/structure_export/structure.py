@@ -15,9 +15,10 @@ import numpy as np
 from jaxtyping import Float
 
 from atlasgs_ns.atlanta.frames import PlaneEstimate
-from atlasgs_ns.atlanta.wall_directions import horizontal_angles_deg, horizontal_basis
+from atlasgs_ns.atlanta.wall_directions import (axial_difference_deg, axial_mean_deg, directions_from_angles_deg,
+                                               horizontal_angles_deg, horizontal_basis)
 from atlasgs_ns.fusion.mesh import TriangleMesh
-from atlasgs_ns.structure_export.planes import (CEILING, FLOOR, WALL, FitConfig, FittedPlane, WallSegment,
+from atlasgs_ns.structure_export.planes import (CEILING, FLOOR, FitConfig, FittedPlane, WallSegment,
                                                 faces_of, fit_class_plane, fit_wall_segments,
                                                 pool_faces)
 
@@ -105,24 +106,23 @@ def wall_directions_record(segments: Sequence[WallSegment], gravity: np.ndarray,
     azimuths = horizontal_angles_deg(np.stack([s.normal for s in segments]), g)
     groups: List[List[int]] = []
     means: List[float] = []
+    areas = np.array([s.inlier_area for s in segments])
     for i in order:
-        gaps = [abs((azimuths[i] - m + 90.0) % 180.0 - 90.0) for m in means]
-        k = int(np.argmin(gaps)) if gaps else -1
+        gaps = np.abs(axial_difference_deg(azimuths[i], np.array(means)))
+        k = int(np.argmin(gaps)) if len(gaps) else -1
         if k < 0 or gaps[k] > merge_deg:
             groups.append([i])
             means.append(float(azimuths[i]))
             continue
         groups[k].append(i)
-        doubled = np.radians(2.0 * azimuths[groups[k]])
-        area = np.array([segments[j].inlier_area for j in groups[k]])
-        means[k] = float(np.degrees(np.arctan2(area @ np.sin(doubled), area @ np.cos(doubled))) / 2.0) % 180.0
-    total = float(sum(s.inlier_area for s in segments))
+        means[k] = axial_mean_deg(azimuths[groups[k]], areas[groups[k]])
+    total = float(areas.sum())
+    normals = directions_from_angles_deg(np.array(means), basis)
     records = []
-    for members, azimuth in zip(groups, means):
-        area = float(sum(segments[j].inlier_area for j in members))
-        a = np.radians(azimuth)
-        records.append({"azimuth_deg": azimuth, "normal": (np.cos(a) * basis[0] + np.sin(a) * basis[1]).tolist(),
-                        "support": area / total, "support_area_m2": area, "segments": len(members)})
+    for members, azimuth, normal in zip(groups, means, normals):
+        area = float(areas[members].sum())
+        records.append({"azimuth_deg": azimuth, "normal": normal.tolist(), "support": area / total,
+                        "support_area_m2": area, "segments": len(members)})
     return sorted(records, key=lambda r: -r["support_area_m2"])
 
 
@@ -155,7 +155,7 @@ def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: F
         azimuth = float(horizontal_angles_deg(seg.normal, g)[0])  # the plan frame's axes are horizontal_basis(g)
         nearest = None
         if directions:
-            diffs = [abs((azimuth - d["azimuth_deg"] + 90.0) % 180.0 - 90.0) for d in directions]
+            diffs = np.abs(axial_difference_deg(azimuth, np.array([d["azimuth_deg"] for d in directions])))
             nearest = int(np.argmin(diffs))
         walls.append({"normal": seg.normal.tolist(), "offset": seg.offset, "azimuth_deg": azimuth,
                       "tilt_deg": seg.tilt_deg, "endpoints": ends.tolist(), "endpoints_plan": to_plan(ends, frame).tolist(),
