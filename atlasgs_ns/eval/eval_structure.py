@@ -34,7 +34,7 @@ from atlasgs_ns.data import contract
 from atlasgs_ns.eval.depth_render import pixel_rays_camera
 from atlasgs_ns.eval.eval_mesh import EvalInputError, find_sparse_dir, load_colmap_cameras
 from atlasgs_ns.eval.semantic_iou import ConfusionMatrix
-from atlasgs_ns.eval.structure_truth import StructureTruth, TruthError, read_structure_truth
+from atlasgs_ns.eval.structure_truth import StructureTruth, TruthError, read_structure_truth, read_true_mesh
 from atlasgs_ns.fusion.mesh import TriangleMesh
 from atlasgs_ns.fusion.mesh_io import MeshFileError, read_mesh
 from atlasgs_ns.structure_export.atomic import write_json
@@ -86,34 +86,38 @@ def plane_height_error(g_pred: np.ndarray, value_pred: float, g_true: np.ndarray
     return float(-(g_pred @ q + sign * value_pred) / (g_pred @ g_true))
 
 
-def recovered_directions(pred: np.ndarray, true: np.ndarray, up: np.ndarray,
-                         tolerance_deg: float = DIRECTION_TOLERANCE_DEG) -> List[Optional[float]]:
-    """Per true direction, the error of the exported one it is paired with in the largest one-to-one pairing
-    that uses only pairs within tolerance_deg (ties: the smallest total error), or None."""
+def direction_errors_deg(pred: np.ndarray, true: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """[T, P] sign-free angles (degrees) between the horizontal parts of true [T, 3] and exported [P, 3] directions."""
+    return np.array([[angle_deg(_horizontal(t, up), _horizontal(p, up), sign_free=True) for p in pred]
+                     for t in true]).reshape(len(true), len(pred))
+
+
+def recovered_directions(cost: np.ndarray, tolerance_deg: float = DIRECTION_TOLERANCE_DEG) -> List[Optional[float]]:
+    """Per true direction (row of `cost`, direction_errors_deg), the error of the exported one it is paired with in
+    the largest one-to-one pairing that uses only pairs within tolerance_deg (ties: the smallest total error), or None."""
     from scipy.optimize import linear_sum_assignment
 
-    if len(pred) == 0 or len(true) == 0:
-        return [None] * len(true)
-    cost = np.array([[angle_deg(_horizontal(t, up), _horizontal(p, up), sign_free=True) for p in pred] for t in true])
-    gated = np.where(cost <= tolerance_deg, cost, 1e6)
-    rows, cols = linear_sum_assignment(gated)
-    out: List[Optional[float]] = [None] * len(true)
+    out: List[Optional[float]] = [None] * cost.shape[0]
+    if cost.size == 0:
+        return out
+    rows, cols = linear_sum_assignment(np.where(cost <= tolerance_deg, cost, 1e6))
     for r, c in zip(rows, cols):
         if cost[r, c] <= tolerance_deg:
             out[int(r)] = float(cost[r, c])
     return out
 
 
-def match_directions(pred: np.ndarray, true: np.ndarray, up: np.ndarray) -> List[dict]:
+def match_directions(cost: np.ndarray) -> List[dict]:
+    """Per true direction (row of `cost`, direction_errors_deg), its exported match in the one-to-one pairing of
+    the smallest total error, and that error."""
     from scipy.optimize import linear_sum_assignment
 
-    if len(pred) == 0 or len(true) == 0:
-        return [{"true_index": i, "pred_index": None, "error_deg": None} for i in range(len(true))]
-    cost = np.array([[angle_deg(_horizontal(t, up), _horizontal(p, up), sign_free=True) for p in pred] for t in true])
+    if cost.size == 0:
+        return [{"true_index": i, "pred_index": None, "error_deg": None} for i in range(cost.shape[0])]
     rows, cols = linear_sum_assignment(cost)
     found = {int(r): int(c) for r, c in zip(rows, cols)}
     return [{"true_index": i, "pred_index": found.get(i), "error_deg": None if i not in found else float(cost[i, found[i]])}
-            for i in range(len(true))]
+            for i in range(cost.shape[0])]
 
 
 def _point_segment_distance_2d(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
@@ -191,29 +195,23 @@ def _sparse_rays(view, hw: tuple) -> np.ndarray:
     return np.concatenate([np.broadcast_to(-R.T @ t, dirs.shape), dirs], -1).astype(np.float32).reshape(-1, 6)
 
 
-def seen_wall_area(scene: Path, truth: StructureTruth) -> Optional[np.ndarray]:
-    """float [K] area (m^2) of the true wall faces of each true direction that some sparse/0 camera sees
-    (gt/mesh.ply ray-cast at the cameras' own resolution); None without gt/mesh.ply and gt/face_labels.npy."""
+def seen_wall_area(scene: Path, truth: StructureTruth, gt: TriangleMesh, gt_labels: np.ndarray) -> np.ndarray:
+    """float [K] area (m^2) of the true wall faces (gt [F faces], gt_labels [F]) of each true direction that some
+    sparse/0 camera sees (the true mesh ray-cast at the cameras' own resolution)."""
     import open3d as o3d
 
     from atlasgs_ns.data.colmap_model import read_colmap_model
 
-    mesh_path, labels_path = Path(scene) / "gt" / "mesh.ply", Path(scene) / "gt" / "face_labels.npy"
-    if not (mesh_path.is_file() and labels_path.is_file()) or len(truth.wall_normals) == 0:
-        return None
-    gt = read_mesh(mesh_path)
-    labels = np.load(labels_path)
-    if len(labels) != gt.num_faces:
-        raise TruthError(f"{labels_path}: {len(labels)} labels for the {gt.num_faces} faces of {mesh_path}")
     raycast = o3d.t.geometry.RaycastingScene()
     raycast.add_triangles(o3d.core.Tensor(gt.vertices.astype(np.float32)), o3d.core.Tensor(gt.faces.astype(np.uint32)))
     seen = np.zeros(gt.num_faces, dtype=bool)
     for view in read_colmap_model(find_sparse_dir(scene)).views:
         ids = raycast.cast_rays(o3d.core.Tensor(_sparse_rays(view, (view.height, view.width))))["primitive_ids"].numpy()
         seen[ids[ids != o3d.t.geometry.RaycastingScene.INVALID_ID].astype(np.int64)] = True
-    walls = seen & (labels == WALL)
+    walls = seen & (gt_labels == WALL)
     up = truth.gravity
-    flat = gt.face_normals()[walls] - np.outer(gt.face_normals()[walls] @ up, up)
+    wall_normals = gt.face_normals()[walls]
+    flat = wall_normals - np.outer(wall_normals @ up, up)
     flat /= np.maximum(np.linalg.norm(flat, axis=1, keepdims=True), 1e-12)
     true_flat = np.stack([_horizontal(t, up) for t in truth.wall_normals])
     cos = np.abs(flat @ true_flat.T)  # [faces, K], sign-free
@@ -224,10 +222,13 @@ def seen_wall_area(scene: Path, truth: StructureTruth) -> Optional[np.ndarray]:
 
 
 def direction_summary(matches: List[dict], seen: Optional[np.ndarray], exported: int) -> dict:
-    """Max / mean matched error over all true directions, and over the seen ones (seen area >= SEEN_AREA_M2)."""
+    """Max / mean matched error over all true directions, how many are recovered (matches' recovered_error_deg),
+    and, with `seen`, the same over the seen ones (seen area >= SEEN_AREA_M2)."""
     errors = [m["error_deg"] for m in matches if m["error_deg"] is not None]
     out = {"max": max(errors) if errors else None, "mean": float(np.mean(errors)) if errors else None,
-           "true": len(matches), "exported": exported}
+           "true": len(matches), "exported": exported,
+           "recovered": sum(m["recovered_error_deg"] is not None for m in matches),
+           "recovered_tolerance_deg": DIRECTION_TOLERANCE_DEG}
     if seen is not None:
         seen_idx = [i for i in range(len(matches)) if seen[i] >= SEEN_AREA_M2]
         seen_errors = [matches[i]["error_deg"] for i in seen_idx if matches[i]["error_deg"] is not None]
@@ -300,26 +301,26 @@ def evaluate_structure(run_dir: Path, scene: Path) -> dict:
             value = float(fit["offset"]) if kind == "floor" else -float(fit["offset"])
             out[f"{kind}_mesh_fit_height_error_m"] = plane_height_error(n, value, truth.gravity, true_value, centre, kind)
     pred_dirs = np.asarray([d["normal"] for d in structure["wall_directions"]], dtype=np.float64).reshape(-1, 3)
-    out["wall_directions"] = match_directions(pred_dirs, truth.wall_normals, truth.gravity)
-    seen = seen_wall_area(Path(scene), truth)
-    if seen is not None:
+    gt_mesh, gt_labels = read_true_mesh(Path(scene))
+    cost = direction_errors_deg(pred_dirs, truth.wall_normals, truth.gravity)
+    out["wall_directions"] = match_directions(cost)
+    seen = None
+    if gt_mesh is not None and len(truth.wall_normals):
+        seen = seen_wall_area(Path(scene), truth, gt_mesh, gt_labels)
         for match in out["wall_directions"]:
             match["seen_area_m2"] = float(seen[match["true_index"]])
-    out["wall_direction_error_deg"] = direction_summary(out["wall_directions"], seen, len(pred_dirs))
-    recovered = recovered_directions(pred_dirs, truth.wall_normals, truth.gravity)
-    out["wall_direction_error_deg"].update({"recovered": sum(e is not None for e in recovered),
-                                            "recovered_tolerance_deg": DIRECTION_TOLERANCE_DEG})
+    recovered = recovered_directions(cost)
     for match, error in zip(out["wall_directions"], recovered):
         match["recovered_error_deg"] = error
+    out["wall_direction_error_deg"] = direction_summary(out["wall_directions"], seen, len(pred_dirs))
     out["walls"] = match_walls(structure, truth)
     offsets = [abs(w["offset_error_m"]) for w in out["walls"] if w["pred_index"] is not None]
     out["wall_segment_error"] = {"source": truth.walls_source, "true": len(truth.walls), "matched": len(offsets),
                                  "exported": len(structure["wall_segments"]),
                                  "mean_abs_offset_m": float(np.mean(offsets)) if offsets else None,
                                  "max_abs_offset_m": max(offsets) if offsets else None}
-    gt_mesh_path, gt_labels_path = Path(scene) / "gt" / "mesh.ply", Path(scene) / "gt" / "face_labels.npy"
-    if gt_mesh_path.is_file() and gt_labels_path.is_file():
-        out["labels_3d"] = labels_3d(mesh, read_mesh(gt_mesh_path), np.load(gt_labels_path))
+    if gt_mesh is not None:
+        out["labels_3d"] = labels_3d(mesh, gt_mesh, gt_labels)
     out["labels_in_views"] = labels_in_views(mesh, Path(scene))
     return out
 

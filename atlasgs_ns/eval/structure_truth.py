@@ -6,12 +6,13 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from atlasgs_ns.fusion.mesh import TriangleMesh
 from atlasgs_ns.fusion.mesh_io import read_mesh
 
 WALL = 1
@@ -57,18 +58,26 @@ def _walls_from_record(records: list, path: Path) -> List[WallTruth]:
     return walls
 
 
+def read_true_mesh(scene: Path) -> Tuple[Optional[TriangleMesh], Optional[np.ndarray]]:
+    """(gt/mesh.ply, gt/face_labels.npy [F]) of a scene, or (None, None) when it lacks either; TruthError when
+    they disagree on the face count."""
+    mesh_path, labels_path = Path(scene) / "gt" / "mesh.ply", Path(scene) / "gt" / "face_labels.npy"
+    if not (mesh_path.is_file() and labels_path.is_file()):
+        return None, None
+    mesh, labels = read_mesh(mesh_path), np.load(labels_path)
+    if len(labels) != mesh.num_faces:
+        raise TruthError(f"{labels_path}: {len(labels)} labels for the {mesh.num_faces} faces of {mesh_path}")
+    return mesh, labels
+
+
 def walls_from_mesh(scene: Path, gravity: np.ndarray, floor_offset: float) -> List[WallTruth]:
     """One wall per connected component of the wall faces of gt/mesh.ply (the generator tessellates each
     wall on its own, without vertices shared with its neighbours): total least-squares plane, extent
     along the floor."""
-    mesh_path, labels_path = scene / "gt" / "mesh.ply", scene / "gt" / "face_labels.npy"
-    for path in (mesh_path, labels_path):
+    for path in (scene / "gt" / "mesh.ply", scene / "gt" / "face_labels.npy"):
         if not path.is_file():
             raise TruthError(f"{path}: missing; wall segments need it when gt/planes.json lists none")
-    mesh = read_mesh(mesh_path)
-    labels = np.load(labels_path)
-    if len(labels) != mesh.num_faces:
-        raise TruthError(f"{labels_path}: {len(labels)} labels for the {mesh.num_faces} faces of {mesh_path}")
+    mesh, labels = read_true_mesh(scene)
     faces = mesh.faces[labels == WALL]
     if len(faces) == 0:
         return []
