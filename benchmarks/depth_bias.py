@@ -29,31 +29,27 @@ def _summary(values: np.ndarray) -> dict:
 
 
 def rendered_depth_errors(pipeline, scene: Path, keys=("depth", "depth_median")) -> dict:
-    """{key: {class: summary}} of rendered minus true z-depth (metres) over the training views."""
-    model = pipeline.model
-    model.eval()
-    outputs = pipeline.datamanager.train_dataparser_outputs
-    scale = float(outputs.dataparser_scale)
-    cameras = pipeline.datamanager.train_dataset.cameras
+    """{key: {class: summary}} of rendered minus true z-depth (metres) over the training views, rendered as the
+    exporter renders them (`render_depth_frames`, pixels with accumulation >= 0.5)."""
+    from atlasgs_ns.export.render_views import render_depth_frames
+
+    names = [Path(f).stem for f in pipeline.datamanager.train_dataparser_outputs.image_filenames]
     label_files = contract.list_map_files(scene / "gt" / "semantics")
-    errors = {(k, c): [] for k in keys for c in range(contract.NUM_CLASSES)}
-    for i, name in enumerate(Path(f).stem for f in outputs.image_filenames):
-        out = model.get_outputs_for_camera(cameras[i:i + 1].to(model.device))
-        true = np.load(scene / "gt" / "depth" / f"{name}.npy")
-        labels, _ = contract.read_semantics(label_files[name], true.shape)
-        rendered_hw = out["accumulation"].shape[:2]
-        fy, fx = true.shape[0] // rendered_hw[0], true.shape[1] // rendered_hw[1]  # the run's downscale
-        true = true[fy // 2::fy, fx // 2::fx][:rendered_hw[0], :rendered_hw[1]]
-        labels = labels[fy // 2::fy, fx // 2::fx][:rendered_hw[0], :rendered_hw[1]]
-        covered = out["accumulation"][..., 0].detach().cpu().numpy() >= 0.5
-        for key in keys:
-            depth = out[key][..., 0].detach().cpu().numpy() / scale
-            valid = covered & (true > 0) & np.isfinite(depth)
-            for c in range(contract.NUM_CLASSES):
+    out = {}
+    for key in keys:
+        errors = {c: [] for c in range(contract.NUM_CLASSES)}
+        for name, frame in zip(names, render_depth_frames(pipeline, key, min_accumulation=0.5)):
+            true = np.load(scene / "gt" / "depth" / f"{name}.npy")
+            labels, _ = contract.read_semantics(label_files[name], true.shape)
+            h, w = frame.depth.shape
+            fy, fx = true.shape[0] // h, true.shape[1] // w  # the run's downscale
+            true, labels = true[fy // 2::fy, fx // 2::fx][:h, :w], labels[fy // 2::fy, fx // 2::fx][:h, :w]
+            valid = (frame.depth > 0) & (true > 0)
+            for c in errors:
                 m = valid & (labels == c)
-                errors[(key, c)].append(depth[m] - true[m])
-    return {k: {contract.CLASS_NAMES[c]: _summary(np.concatenate(errors[(k, c)])) for c in range(contract.NUM_CLASSES)}
-            for k in keys}
+                errors[c].append(frame.depth[m] - true[m])
+        out[key] = {contract.CLASS_NAMES[c]: _summary(np.concatenate(v)) for c, v in errors.items()}
+    return out
 
 
 def seed_offsets(pipeline, scene: Path) -> dict:
@@ -61,6 +57,7 @@ def seed_offsets(pipeline, scene: Path) -> dict:
     towards the mean camera centre), or {} for a run without seeds."""
     import open3d as o3d
 
+    from atlasgs_ns.data.dataparser import normalised_to_original
     from atlasgs_ns.data.scene_metadata import SCENE_METADATA_KEY
 
     outputs = pipeline.datamanager.train_dataparser_outputs
@@ -68,8 +65,8 @@ def seed_offsets(pipeline, scene: Path) -> dict:
     if meta.prior_seeds is None or len(meta.prior_seeds.xyz) == 0:
         return {}
     transform, scale = outputs.dataparser_transform.double(), float(outputs.dataparser_scale)
-    seeds = ((meta.prior_seeds.xyz.double() / scale - transform[:3, 3]) @ transform[:3, :3]).numpy()
-    centre = ((meta.camera_centres.double() / scale - transform[:3, 3]) @ transform[:3, :3]).mean(0).numpy()
+    seeds = normalised_to_original(meta.prior_seeds.xyz.double(), transform, scale).numpy()
+    centre = normalised_to_original(meta.camera_centres.double(), transform, scale).mean(0).numpy()
     gt = read_mesh(scene / "gt" / "mesh.ply")
     labels = np.load(scene / "gt" / "face_labels.npy")
     raycast = o3d.t.geometry.RaycastingScene()
