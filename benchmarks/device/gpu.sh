@@ -18,7 +18,8 @@ usage: bash benchmarks/device/gpu.sh [--dry-run] SUBCOMMAND ARGS...
                                              ALONE methods (default splatfacto) trained one at a time (clean times),
                                              then VARIANTS (default "atlasgs atlasgs-seeded") concurrently; each
                                              exported and scored, cut at DEADLINE_S; tables.md and all.tgz.
-                                             Env: ALONE="...", CONCURRENT=1 (ALONE together with the variants)
+                                             Env: ALONE="...", CONCURRENT=1 (ALONE together with the variants),
+                                             KEEP="METHOD..." (their checkpoints, no optimiser state: checkpoints.tgz)
   pair STEPS [TIMEOUT_S=580]                 METHODS (default "splatfacto atlasgs") one after the other, each alone,
                                              same steps, no export; one JSON and log per method
   long METHOD STEPS [TIMEOUT_S=560]          one method alone for the longest schedule a call allows, no export
@@ -204,6 +205,8 @@ cmd_quality() {
   stamp "all finished"
   head -2 "$(ls /tmp/compare_*/table.md 2>/dev/null | head -1)" 2>/dev/null; cat "$OUT/tables.md" 2>/dev/null
   pack_compare_results all.tgz 'compare_*/*.log' 'compare_*/*.json' 'compare_*/*_mesh/*.json' 'compare_*/*_renders'
+  # shellcheck disable=SC2086  # KEEP: methods whose checkpoints (no optimiser state) come back for a re-export
+  [ -z "$KEEP" ] || python3 benchmarks/device/keep_checkpoints.py /tmp/runs "$OUT/checkpoints.tgz" $KEEP
 }
 
 cmd_pair() {
