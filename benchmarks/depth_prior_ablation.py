@@ -33,6 +33,7 @@ VARIANTS = {
     "blended-turn": "depth-turn",
     "blended-turn-robust": "depth-turn-robust",
     "blended-paper-fit": "depth-paper-fit",
+    "blended-sfm": "depth-sfm",  # the prior mapped by its fixed alignment to the SfM depths
     "median": "depth-median",
     "surfel": "depth-surfel",
     "surfel-robust": "depth-surfel-robust",

@@ -218,3 +218,54 @@ def test_the_depth_loss_moves_surfels_instead_of_turning_them():
     # what is left reaches the orientation through the blending weights only (here they cancel)
     assert dquat is None or float(dquat.norm()) < 1e-6 * float(dquat_raster.norm())
     assert torch.allclose(dmean, dmean_raster, rtol=1e-3, atol=1e-9)  # the same push on the position
+
+
+def _plane_depth(distance: float, hw=(24, 32), focal: float = 30.0) -> torch.Tensor:
+    """z-depth [H,W,1] of a tilted plane n . X = distance seen by a pinhole camera at the origin."""
+    h, w = hw
+    v, u = torch.meshgrid(torch.arange(h) + 0.5, torch.arange(w) + 0.5, indexing="ij")
+    rays = torch.stack([(u - w / 2) / focal, (v - h / 2) / focal, torch.ones_like(u)], -1)
+    normal = torch.tensor([0.3, -0.2, 1.0]) / torch.tensor([0.3, -0.2, 1.0]).norm()
+    return (distance / (rays @ normal))[..., None]
+
+
+@pytest.mark.parametrize("prior_kind", ["depth", "disparity"])
+def test_only_the_fixed_alignment_sees_a_wall_in_front_of_its_place(prior_kind):
+    """The mechanism behind walls and ceilings rendered 10-20 cm in front of the truth with an exact prior: a
+    plane moved along its normal scales its whole depth map by one factor, which a per-image scale fitted to
+    the render absorbs (zero loss, no gradient); the image's alignment to the SfM depths, fixed before
+    training, pulls the plane back."""
+    true = _plane_depth(3.0)
+    x = true if prior_kind == "depth" else 1.0 / true
+    prior = 0.4 * x + 0.7  # affine-invariant: known only up to scale and shift
+    fixed = torch.tensor([1 / 0.4, -0.7 / 0.4])  # what the SfM alignment finds for an exact prior
+    valid = torch.ones_like(true, dtype=torch.bool)
+    render = _plane_depth(2.8).requires_grad_(True)  # 20 cm in front
+
+    def loss_and_grad(fit: str):
+        render.grad = None
+        loss = losses.mono_depth_loss(render, prior, valid, valid, prior_kind, fit=fit, fixed_scale_shift=fixed,
+                                      fixed_usable=torch.tensor(True))
+        loss.backward()
+        return float(loss), render.grad.clone()
+
+    for fit in ("prior_to_render", "render_to_prior"):
+        loss, grad = loss_and_grad(fit)
+        assert loss < 1e-8 and float(grad.abs().max()) < 1e-6
+    loss, grad = loss_and_grad("sfm")
+    assert loss > 1e-3
+    assert bool((grad < 0).all())  # descent increases every pixel's depth: the wall moves back
+    render_true = true.clone().requires_grad_(True)
+    at_truth = losses.mono_depth_loss(render_true, prior, valid, valid, prior_kind, fit="sfm",
+                                      fixed_scale_shift=fixed, fixed_usable=torch.tensor(True))
+    assert float(at_truth) < 1e-10
+
+
+def test_without_a_usable_alignment_the_fixed_fit_falls_back_to_the_per_step_fit():
+    true, render = _plane_depth(3.0), _plane_depth(2.8)
+    prior, valid = 0.4 * true + 0.7, torch.ones_like(true, dtype=torch.bool)
+    wrong = torch.tensor([5.0, 1.0])
+    unusable = losses.mono_depth_loss(render, prior, valid, valid, fit="sfm", fixed_scale_shift=wrong,
+                                      fixed_usable=torch.tensor(False))
+    per_step = losses.mono_depth_loss(render, prior, valid, valid, fit="prior_to_render")
+    assert torch.allclose(unusable, per_step, atol=1e-10)

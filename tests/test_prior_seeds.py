@@ -140,3 +140,31 @@ def test_the_model_builds_anchors_from_sfm_points_and_seeds(make_tiny_scene, tmp
         torch.testing.assert_close(model.anchor_params["anchors"].data, expected)
         counts[stride] = model.num_anchors
     assert counts[4] > counts[0]  # seeds add anchors where the (here dense) SfM points left cells empty
+
+
+@pytest.mark.parametrize("stride", [0, 4])
+def test_dataparser_aligns_each_training_prior_to_the_normalised_depth(make_tiny_scene, stride):
+    """The depth loss's fixed targets: a * prior + b is the image's z-depth in the normalised frame."""
+    from atlasgs_ns.data import contract
+    from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
+
+    scene = make_tiny_scene(n_images=4, hw=(48, 64))
+    parser = AtlasGSDataParserConfig(data=scene, eval_mode="all", depth_seed_stride=stride).setup()
+    outputs = parser.get_dataparser_outputs("train")
+    meta = outputs.metadata["atlasgs_scene"]
+    assert (meta.prior_seeds is None) == (stride == 0)
+    alignment = meta.prior_alignment
+    assert alignment.scale_shift.shape == (4, 2) and bool(alignment.usable.all())
+    model = read_colmap_model(scene / "sparse" / "0")
+    views = sorted(model.views, key=lambda v: v.name)
+    for i, (view, path) in enumerate(zip(views, meta.priors.depth)):
+        prior, valid = contract.read_depth_prior(path, (view.height, view.width))
+        a, b = alignment.scale_shift[i].tolist()
+        xy, z = view.keypoints_xy[view.keypoint_point_ids >= 0], None
+        rows = np.array([list(model.point_ids).index(p) for p in view.keypoint_point_ids[view.keypoint_point_ids >= 0]])
+        cam = model.points_xyz[rows] @ view.world_to_camera[:3, :3].T + view.world_to_camera[:3, 3]
+        px = np.clip(np.floor(xy).astype(int), 0, [view.width - 1, view.height - 1])
+        ok = valid[px[:, 1], px[:, 0]]
+        predicted = a * prior[px[ok, 1], px[ok, 0]] + b
+        assert np.median(np.abs(predicted - outputs.dataparser_scale * cam[ok, 2]) / (outputs.dataparser_scale * cam[ok, 2])) < 0.02
+    assert parser.get_dataparser_outputs("test").metadata["atlasgs_scene"].prior_alignment is None

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Literal, Optional, Type
+from typing import Dict, List, Literal, Optional, Tuple, Type
 
 import numpy as np
 import torch
@@ -25,11 +25,14 @@ from atlasgs_ns.data import contract
 from atlasgs_ns.data.colmap_model import ColmapModel, read_colmap_model
 from atlasgs_ns.data.resize import resize_labels
 from atlasgs_ns.data.scene_metadata import (
-    SCENE_METADATA_KEY, PriorFiles, PriorSeeds, SceneMetadata, SfMPoints, TrackObservations)
+    SCENE_METADATA_KEY, PriorDepthAlignment, PriorFiles, PriorSeeds, SceneMetadata, SfMPoints, TrackObservations)
 from atlasgs_ns.data.tracks import vote_point_labels_from_views
 
 MAP_FOLDERS = {"semantics": contract.SEMANTICS_DIR, "depth": contract.DEPTH_DIR, "normals": contract.NORMALS_DIR}
 """PriorFiles field -> the contract's folder."""
+ALIGNMENT_REFERENCE_STRIDE = 16
+"""Pixel stride of the aligned priors that serve as references for views with too few SfM points, when the
+anchors are not seeded from them (depth_seed_stride 0)."""
 
 
 @dataclass
@@ -58,7 +61,8 @@ class AtlasGSDataParserConfig(DataParserConfig):
     depth_seed_cell_m: float = 0.05
     """Keep one depth-prior seed per cell of this size (scene units) so seeds do not outnumber the surface."""
     depth_seed_max_error: float = 0.1
-    """Skip an image whose aligned prior misses its own SfM depths by more than this (median, relative)."""
+    """Skip an image whose aligned prior misses its own SfM depths by more than this (median, relative): it
+    gives no seeds, and the depth loss fits its scale and shift to the render instead."""
 
 
 def skip_folders(config: AtlasGSDataParserConfig) -> List[str]:
@@ -143,9 +147,13 @@ class AtlasGSDataParser(DataParser):
         priors = self._find_map_files(scene, stems)
         aabb_half = self.config.scene_scale
         observations = _observations(model, views, indices, factor)
-        seeds = None
-        if split == "train" and self.config.depth_seed_stride > 0:
-            seeds = self._depth_seeds(model, chosen, priors, images_on_disk, stems, meta, transform, scale)
+        seeds = alignment = None
+        if split == "train" and priors.depth is not None:
+            alignment, seeds = self._align_depth_priors(model, chosen, priors, images_on_disk, stems, meta, transform, scale)
+        elif split == "train" and self.config.depth_seed_stride > 0:
+            raise contract.SceneDataError(
+                f"{Path(self.config.data) / contract.DEPTH_DIR}: depth_seed_stride > 0 needs the depth priors"
+            )
         labels = None
         if split == "train" and priors.semantics is not None:  # only the training split initialises the model
             labels = _voted_labels(model, chosen, priors.semantics, factor)
@@ -163,7 +171,7 @@ class AtlasGSDataParser(DataParser):
             scene_kind=meta.declared_kind, units=meta.units,
             depth_prior_kind=meta.depth_prior, downscale_factor=factor, dataparser_scale=scale,
             dataparser_transform=transform, camera_centres=poses[indices, :3, 3].clone(), image_stems=stems,
-            points=points, priors=priors, prior_seeds=seeds,
+            points=points, priors=priors, prior_seeds=seeds, prior_alignment=alignment,
         )
         return DataparserOutputs(
             image_filenames=[images_on_disk[s] for s in stems],
@@ -175,28 +183,33 @@ class AtlasGSDataParser(DataParser):
             dataparser_scale=scale,
         )
 
-    def _depth_seeds(self, model: ColmapModel, views, priors: PriorFiles, images_on_disk, stems, meta,
-                     transform: torch.Tensor, scale: float) -> PriorSeeds:
+    def _align_depth_priors(self, model: ColmapModel, views, priors: PriorFiles, images_on_disk, stems, meta,
+                            transform: torch.Tensor, scale: float) -> Tuple[PriorDepthAlignment, Optional[PriorSeeds]]:
+        """Each training image's prior aligned to the SfM depths (the depth loss's metric targets) and, with
+        depth_seed_stride > 0, the anchor seeds back-projected from the aligned priors."""
         from atlasgs_ns.data.prior_seeds import depth_prior_seed_points, thin_to_cells, usable
 
-        prior_files = priors.depth
-        if prior_files is None:
-            raise contract.SceneDataError(
-                f"{Path(self.config.data) / contract.DEPTH_DIR}: depth_seed_stride > 0 needs the depth priors"
-            )
+        stride = self.config.depth_seed_stride
+        seeding = stride > 0
         xyz, rgb, alignments = depth_prior_seed_points(
-            model, views, prior_files, [images_on_disk[s] for s in stems], meta.depth_prior,
-            self.config.depth_seed_stride, max_relative_error=self.config.depth_seed_max_error,
+            model, views, priors.depth, [images_on_disk[s] for s in stems] if seeding else None, meta.depth_prior,
+            stride if seeding else ALIGNMENT_REFERENCE_STRIDE, max_relative_error=self.config.depth_seed_max_error,
         )
+        ok = [usable(a, self.config.depth_seed_max_error) for a in alignments]
+        # metric z = a p + b -> normalised z = scale (a p + b); metric 1/z = a p + b -> normalised 1/z = (a p + b) / scale
+        unit = scale if meta.depth_prior == "depth" else 1.0 / scale
+        scale_shift = torch.tensor([[a.scale * unit, a.shift * unit] if good else [0.0, 0.0]
+                                    for a, good in zip(alignments, ok)], dtype=torch.float32).reshape(-1, 2)
+        alignment = PriorDepthAlignment(scale_shift=scale_shift, usable=torch.tensor(ok, dtype=torch.bool))
+        errors = [a.relative_error for a, good in zip(alignments, ok) if good]
+        CONSOLE.print(f"depth priors aligned to SfM: {sum(ok)}/{len(views)} images "
+                      f"(median error {100 * float(np.median(errors)) if errors else float('nan'):.1f} %)")
+        if not seeding:
+            return alignment, None
         xyz, rgb = thin_to_cells(xyz, rgb, self.config.depth_seed_cell_m)
-        used = [a for a in alignments if usable(a, self.config.depth_seed_max_error)]
-        errors = [a.relative_error for a in used]
-        CONSOLE.print(
-            f"depth-prior seeds: {len(xyz)} points from {len(used)}/{len(views)} images "
-            f"(median alignment error {100 * float(np.median(errors)) if errors else float('nan'):.1f} %)"
-        )
+        CONSOLE.print(f"depth-prior seeds: {len(xyz)} points")
         xyz_normalised = original_to_normalised(torch.from_numpy(xyz).float(), transform, scale)
-        return PriorSeeds(xyz=xyz_normalised, rgb=torch.from_numpy(rgb))
+        return alignment, PriorSeeds(xyz=xyz_normalised, rgb=torch.from_numpy(rgb))
 
     def _find_map_files(self, scene: Path, stems: List[str]) -> PriorFiles:
         skipped = skip_folders(self.config)

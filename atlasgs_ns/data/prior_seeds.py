@@ -139,7 +139,7 @@ def backproject(depth: np.ndarray, keep: np.ndarray, view: ColmapView, stride: i
 
 
 def depth_prior_seed_points(model: ColmapModel, views: Sequence[ColmapView], prior_files: Sequence[Path],
-                            image_files: Sequence[Path], prior_kind: str, stride: int,
+                            image_files: Optional[Sequence[Path]], prior_kind: str, stride: int,
                             max_relative_error: float = 0.1, min_points: int = 8, max_passes: int = 3,
                             ) -> Tuple[np.ndarray, np.ndarray, List[Optional[PriorAlignment]]]:
     """(xyz [N,3] float64 in the COLMAP frame, rgb [N,3] uint8, per-view alignment or None).
@@ -148,6 +148,7 @@ def depth_prior_seed_points(model: ColmapModel, views: Sequence[ColmapView], pri
     look at bare walls) are then aligned to the seeds of the views aligned so far, projected into them,
     for up to `max_passes` rounds. A view contributes only when its fit is within `max_relative_error`
     (median, relative), so a prior that is not affine in depth adds nothing rather than a wrong surface.
+    `image_files` None: the seeds get no colours (wanted for their alignments only).
     """
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
@@ -162,7 +163,8 @@ def depth_prior_seed_points(model: ColmapModel, views: Sequence[ColmapView], pri
     for round_index in range(max_passes + 1):
         for i, view in enumerate(views):
             if i not in seeds and usable(alignments[i], max_relative_error):
-                seeds[i] = view_seeds(priors[i], alignments[i], view, image_files[i], prior_kind, stride)
+                image = None if image_files is None else image_files[i]
+                seeds[i] = view_seeds(priors[i], alignments[i], view, image, prior_kind, stride)
         pending = [i for i in range(len(views)) if not usable(alignments[i], max_relative_error)]
         if not pending or not seeds or round_index == max_passes:
             break
@@ -182,7 +184,7 @@ def depth_prior_seed_points(model: ColmapModel, views: Sequence[ColmapView], pri
 
 
 def view_seeds(prior_and_valid: Tuple[np.ndarray, np.ndarray], alignment: PriorAlignment, view: ColmapView,
-               image_path: Path, prior_kind: str, stride: int) -> Tuple[np.ndarray, np.ndarray]:
+               image_path: Optional[Path], prior_kind: str, stride: int) -> Tuple[np.ndarray, np.ndarray]:
     """Back-projected seeds of one aligned view and their image colours. Pixels outside the 2nd-98th
     percentile of the view's aligned depth are left out (a smooth prior is least reliable at its extremes)."""
     prior, valid = prior_and_valid
@@ -194,6 +196,8 @@ def view_seeds(prior_and_valid: Tuple[np.ndarray, np.ndarray], alignment: PriorA
     low, high = np.percentile(depth[keep], [2.0, 98.0])
     keep &= (depth >= low) & (depth <= high)
     xyz, pixels = backproject(depth, keep, view, stride)
+    if image_path is None:  # only the alignment is wanted: the seeds serve as references, not as anchors
+        return xyz, np.zeros((len(xyz), 3), dtype=np.uint8)
     rgb = resize_image(contract.read_image(image_path), (view.height, view.width))
     return xyz, rgb[pixels[:, 0], pixels[:, 1]]
 

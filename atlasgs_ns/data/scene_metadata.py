@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Literal, Mapping, Optional
 
-from jaxtyping import Float, Int64, UInt8
+from jaxtyping import Bool, Float, Int64, UInt8
 from torch import Tensor
 
 from atlasgs_ns.data.contract import SceneKind
@@ -80,6 +80,17 @@ class PriorSeeds:
 
 
 @dataclass(frozen=True)
+class PriorDepthAlignment:
+    """Per training image, the scale and shift that map its affine-invariant depth prior to the metric depth
+    of the SfM points it observes (or, for views with too few, of the other views' aligned priors), converted
+    to the normalised frame: a * prior + b is the z-depth there, or its inverse for disparity priors."""
+
+    scale_shift: Float[Tensor, "N 2"]
+    usable: Bool[Tensor, "N"]
+    """Whether the image has an alignment within the dataparser's `depth_seed_max_error`."""
+
+
+@dataclass(frozen=True)
 class SceneMetadata:
     scene_dir: Path
     scene_json: Path
@@ -99,6 +110,8 @@ class SceneMetadata:
     points: SfMPoints
     priors: PriorFiles
     prior_seeds: Optional[PriorSeeds] = None
+    prior_alignment: Optional[PriorDepthAlignment] = None
+    """Training split with depth priors only."""
 
 
 def scene_metadata(metadata: Optional[Mapping]) -> SceneMetadata:

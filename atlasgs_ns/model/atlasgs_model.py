@@ -46,7 +46,9 @@ class LossWeights:
     """What the depth prior supervises: "blended", the rendered depth of each pixel (paper eq. 8); "surfel",
     every surfel's own depth along each ray, weighted by its blending weight; "median", the median depth."""
     depth_fit: losses.DepthFit = "prior_to_render"
-    """Direction of the per-image scale/shift fit ("render_to_prior" is the paper's eq. 8; blended/median only)."""
+    """How each image's prior is mapped to the render's depth: "prior_to_render" fits scale and shift to the
+    render every step; "render_to_prior" the paper's eq. 8 direction (blended/median only); "sfm" the image's
+    fixed alignment to the SfM depths, fitted once by the dataparser (per-step fit where it has none)."""
     depth_orientation_grad: bool = False
     """Let the depth loss turn surfels (gradient through the rasterizer's own ray-splat depth). Off: its
     gradient reaches centres (along their normals) and opacities only: model/depth_planes.py says why."""
@@ -138,6 +140,13 @@ class AtlasGSModel(Model):
             self.config.feature_dim, self.config.semantic_dim, self.config.offsets_per_anchor, self.config.mlp_width
         )
         self.depth_prior_kind = scene.depth_prior_kind
+        alignment = scene.prior_alignment
+        n_images = len(scene.image_stems)
+        # not persistent: they come from the scene each time, so checkpoints without them still load
+        self.register_buffer("prior_scale_shift", torch.zeros(n_images, 2) if alignment is None
+                             else alignment.scale_shift.float(), persistent=False)
+        self.register_buffer("prior_aligned", torch.zeros(n_images, dtype=torch.bool) if alignment is None
+                             else alignment.usable.clone(), persistent=False)
         self.planes = build_plane_indicators(scene, self.scene_kind, self.config.structure)
         self.structure = StructureTerms(self.planes, self.config.structure, scene)
         self.ssim = SSIM(data_range=1.0, size_average=True, channel=3)
@@ -307,6 +316,14 @@ class AtlasGSModel(Model):
             return image[..., :3] * image[..., 3:] + background * (1.0 - image[..., 3:])
         return image
 
+    def _prior_alignment_of(self, batch) -> Dict[str, Tensor]:
+        """The batch image's fixed depth-prior alignment (mono_depth_loss's fixed_scale_shift / fixed_usable)."""
+        index = batch.get("image_idx")
+        if index is None or self.config.losses.depth_fit != "sfm" or not self.training:  # eval: other images
+            return {}
+        index = torch.as_tensor(index, device=self.prior_scale_shift.device).reshape(-1)[0]
+        return {"fixed_scale_shift": self.prior_scale_shift[index], "fixed_usable": self.prior_aligned[index]}
+
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
         w = self.config.losses
         gt = self._gt_rgb(batch, outputs["background"])
@@ -318,6 +335,7 @@ class AtlasGSModel(Model):
                 outputs["prior_depth"], batch["mono_depth"], batch["mono_depth_valid"], render_valid, self.depth_prior_kind,
                 norm=w.depth_norm, form=w.depth_form, fit=w.depth_fit, robust_fit=w.depth_robust_fit, alpha=outputs["accumulation"],
                 inverse_depth=outputs["inverse_depth"], inverse_depth_square=outputs["inverse_depth_square"],
+                **self._prior_alignment_of(batch),
             )
         if "mono_normal" in batch and w.normal > 0 and self.step >= w.normal_start:
             loss["normal_loss"] = w.normal * self.loss_fns.normal_prior_loss(

@@ -72,23 +72,38 @@ def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:
 
 
 DepthForm = Literal["surfel", "blended", "median"]
-DepthFit = Literal["prior_to_render", "render_to_prior"]
+DepthFit = Literal["prior_to_render", "render_to_prior", "sfm"]
+
+
+def prior_to_render_fit(
+    prior: Float[Tensor, "M"], render: Float[Tensor, "M"], weights: Float[Tensor, "M"], iterations: int,
+    fixed_scale_shift: Optional[Float[Tensor, "2"]] = None, fixed_usable: Optional[Bool[Tensor, ""]] = None,
+) -> tuple[Tensor, Tensor]:
+    """a, b with a * prior + b the depth target of each pixel: the image's fixed metric alignment where it has a
+    usable one (`fit` "sfm"), otherwise the least-squares fit to the detached render (per step)."""
+    a, b = fit_scale_shift_robust(prior, render, weights, iterations)
+    if fixed_scale_shift is None or fixed_usable is None:
+        return a, b
+    fixed = fixed_scale_shift.to(a)
+    return torch.where(fixed_usable, fixed[0], a), torch.where(fixed_usable, fixed[1], b)
 
 
 def aligned_prior_inverse_depth(
     depth: Float[Tensor, "H W 1"], prior: Float[Tensor, "H W 1"], mask: Bool[Tensor, "H W 1"], prior_kind: str,
-    robust_iterations: int = 3,
+    robust_iterations: int = 3, fixed_scale_shift: Optional[Float[Tensor, "2"]] = None,
+    fixed_usable: Optional[Bool[Tensor, ""]] = None,
 ) -> tuple[Float[Tensor, "H W 1"], Bool[Tensor, "H W 1"]]:
     """(1 / t, where t > 0): the affine-invariant prior mapped into the render's units by the least-squares
-    scale and shift that best explain the (detached) rendered `depth`, in depth or inverse depth as the prior
-    is; the pixels where the aligned prior is not a positive depth drop out of the mask."""
+    scale and shift that best explain the (detached) rendered `depth` (or by the image's fixed alignment, see
+    `prior_to_render_fit`), in depth or inverse depth as the prior is; the pixels where the aligned prior is
+    not a positive depth drop out of the mask."""
     d = depth.detach()
     if prior_kind == "disparity":
         d = 1.0 / d.clamp_min(1e-6)
     flat = mask.reshape(-1)
     d_flat = torch.where(flat, d.reshape(-1), torch.zeros_like(d.reshape(-1)))
     p_flat = torch.where(flat, prior.reshape(-1).to(d.dtype), torch.zeros_like(d_flat))  # NaN where invalid
-    a, b = fit_scale_shift_robust(p_flat, d_flat, flat.to(d.dtype), robust_iterations)
+    a, b = prior_to_render_fit(p_flat, d_flat, flat.to(d.dtype), robust_iterations, fixed_scale_shift, fixed_usable)
     aligned = (a * p_flat + b).reshape(d.shape)
     ok = mask & (aligned > 1e-6)
     safe = torch.where(ok, aligned, torch.ones_like(aligned))
@@ -128,8 +143,10 @@ def mono_depth_loss(
     alpha: Optional[Float[Tensor, "H W 1"]] = None,
     inverse_depth: Optional[Float[Tensor, "H W 1"]] = None,
     inverse_depth_square: Optional[Float[Tensor, "H W 1"]] = None,
+    fixed_scale_shift: Optional[Float[Tensor, "2"]] = None,
+    fixed_usable: Optional[Bool[Tensor, ""]] = None,
 ) -> Tensor:
-    """Scale-and-shift invariant depth loss against an affine-invariant prior (paper eq. 8).
+    """Depth loss against an affine-invariant prior (paper eq. 8).
 
     The prior is mapped onto the render by the least-squares scale and shift that best explain the rendered
     `depth` (detached), so residuals are relative errors in the render's own units whatever the prior's
@@ -141,6 +158,12 @@ def mono_depth_loss(
       "surfel": `surfel_depth_error` (needs alpha, inverse_depth, inverse_depth_square): every surfel on a
         pixel's ray is held to the prior, weighted by its blending weight (a floater is pulled onto the
         surface or faded, the surface behind it is left alone). Measured worse for the mesh than "blended".
+    `fit` "sfm" maps the prior with the image's fixed scale and shift (`fixed_scale_shift`), fitted once to the
+    metric depth of the SfM points the image sees (the dataparser's alignment), and falls back to the per-step
+    fit where the image has none (`fixed_usable` False). A per-image fit to the render cannot see a plane that
+    sits in front of its true place: moving a plane along its normal scales its depth map by one factor, which
+    the fitted scale absorbs, so on views dominated by a textureless wall or ceiling the per-step forms leave
+    the surface wherever it drifted; the fixed alignment does not.
     `fit` "render_to_prior" (blended / median only) aligns the render to the prior as the paper writes it,
     ((w D + q) - D_prior) relative to the prior's mean. `robust_fit` reweights the fit (see
     `fit_scale_shift_robust`) so that a floater's pixels do not shift the target of the whole image.
@@ -149,7 +172,8 @@ def mono_depth_loss(
     mask = prior_valid & render_valid
     iterations = 3 if robust_fit else 0
     if form == "surfel":
-        tau, ok = aligned_prior_inverse_depth(depth, prior, mask, prior_kind, iterations)
+        fixed = fixed_scale_shift if fit == "sfm" else None
+        tau, ok = aligned_prior_inverse_depth(depth, prior, mask, prior_kind, iterations, fixed, fixed_usable)
         if alpha is None or inverse_depth is None or inverse_depth_square is None:
             raise ValueError("mono_depth_loss form 'surfel' needs alpha, inverse_depth and inverse_depth_square")
         error = surfel_depth_error(alpha, inverse_depth, inverse_depth_square, tau)
@@ -169,7 +193,7 @@ def mono_depth_loss(
         residual = (a * d + b) - p
         scale = _masked_mean(p.abs(), flat).clamp_min(1e-6)
     else:
-        a, b = fit_scale_shift_robust(p, d, m, iterations)
+        a, b = prior_to_render_fit(p, d, m, iterations, fixed_scale_shift if fit == "sfm" else None, fixed_usable)
         residual = d - (a * p + b)
         scale = _masked_mean(d.detach().abs(), flat).clamp_min(1e-6)  # relative error: disparity and depth alike
     relative = residual / scale
