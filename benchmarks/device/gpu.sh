@@ -36,7 +36,8 @@ usage: bash benchmarks/device/gpu.sh [--dry-run] SUBCOMMAND ARGS...
   urban SCENE [STEPS=3000] [TIMEOUT_S=560]   METHODS (default "atlasgs-urban splatfacto atlasgs-urban-no-structure")
                                              of benchmarks/urban_benchmark.py one after another on an urban scene:
                                              trained, exported at the scene's scale, scored at the urban scale
-                                             (25 cm), ground and facade directions; results.json and table.md
+                                             (25 cm), ground and facade directions; results.json and table.md.
+                                             Env: KEEP="METHOD..." (as for quality)
   help                                       this text
 
 METHOD and VARIANTS are benchmarks/compare_methods.py names; SCENE a scene folder (e.g. .device/scenes/full);
@@ -298,6 +299,8 @@ cmd_urban() {
   errors_of /tmp/urban/*.log; tail -8 "$OUT/urban.log"
   cp /tmp/urban/results.json /tmp/urban/table.md "$OUT/" 2>/dev/null
   pack_compare_results urban_logs.tgz 'urban/*.log' 'urban/*.json' 'urban/*_mesh/*.json'
+  # shellcheck disable=SC2086  # KEEP: as in `quality`
+  [ -z "$KEEP" ] || python3 benchmarks/device/keep_checkpoints.py /tmp/runs_urban "$OUT/checkpoints.tgz" $KEEP
 }
 
 # ------------------------------------------------------------------------------------------- dispatch
