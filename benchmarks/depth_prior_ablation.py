@@ -34,6 +34,7 @@ VARIANTS = {
     "blended-turn-robust": "depth-turn-robust",
     "blended-paper-fit": "depth-paper-fit",
     "blended-sfm": "depth-sfm",  # the prior mapped by its fixed alignment to the SfM depths
+    "blended-sfm-x10": "depth-sfm-x10",
     "median": "depth-median",
     "surfel": "depth-surfel",
     "surfel-robust": "depth-surfel-robust",
