@@ -27,8 +27,7 @@ METHODS = {
     "atlasgs-no-priors": ("atlasgs", "no-priors"),
     "atlasgs-no-scale-cap": ("atlasgs", "no-scale-cap"),
     "atlasgs-no-depth": ("atlasgs", "no-depth"),  # the depth prior's A/B (normal prior kept)
-    "atlasgs-depth-sfm": ("atlasgs", "depth-sfm"),  # the prior mapped by its fixed alignment to the SfM depths
-    "atlasgs-depth-sfm-x10": ("atlasgs", "depth-sfm-x10"),
+    "atlasgs-depth-per-step-0.25": ("atlasgs", "depth-per-step-0.25"),  # the depth term every preset had before
     "atlasgs-seeded": ("atlasgs", "seeded"),
     "atlasgs-seeded-no-2d": ("atlasgs", "seeded-no-2d"),
     "atlasgs-seeded-no-structure": ("atlasgs", "seeded-no-structure"),

@@ -1,7 +1,7 @@
 """Benchmark: what the monocular depth loss does to the mesh, form by form (CPU, `atlasgs-small`).
 
     python benchmarks/depth_prior_ablation.py --scene warped=scenes/small --scene exact=scenes/small_exact \
-        --variants off surfel --seeds 0 1 --out benchmarks/results/depth_prior --jobs 2
+        --variants off sfm per-step-0.25 --seeds 0 1 --out benchmarks/results/depth_prior --jobs 2
 
 Each (scene, variant, seed) trains `atlasgs-small` for --steps, exports its mesh and scores it with the same
 tools as compare_methods.py. Jobs run --jobs at a time, each with one CPU thread (two torch processes with
@@ -27,18 +27,20 @@ from compare_methods import NO_EVAL, train_export_evaluate  # noqa: E402
 # ablation name -> variant of atlasgs_ns/presets/variants.json (None: the preset's own depth term)
 VARIANTS = {
     "off": "no-depth",
-    "blended": None,  # the default: blended depth, plain fit, gradient to centres and opacities only
-    # the form every preset had switched off: the same, with the gradient through the rasterizer's
-    # ray-splat depth (orientation included)
-    "blended-turn": "depth-turn",
-    "blended-turn-robust": "depth-turn-robust",
-    "blended-paper-fit": "depth-paper-fit",
-    "blended-sfm": "depth-sfm",  # the prior mapped by its fixed alignment to the SfM depths
-    "blended-sfm-x10": "depth-sfm-x10",
-    "median": "depth-median",
-    "surfel": "depth-surfel",
-    "surfel-robust": "depth-surfel-robust",
-    "surfel-turn-robust": "depth-surfel-turn-robust",
+    "sfm": None,  # the default: each prior mapped by its fixed alignment to the SfM depths, weight 2.5
+    "sfm-0.25": "depth-sfm-0.25",
+    "sfm-10": "depth-10",
+    "per-step": "depth-per-step",  # scale and shift fitted to the render every step (the paper's form), 2.5
+    "per-step-0.25": "depth-per-step-0.25",  # the form every preset had before (blended depth, weight 0.25)
+    # forms of per-step-0.25 measured before: the gradient through the rasterizer's ray-splat depth
+    # (orientation included), the paper's fit direction, the median / every surfel's depth, a robust fit
+    "per-step-0.25-turn": "depth-turn",
+    "per-step-0.25-turn-robust": "depth-turn-robust",
+    "per-step-0.25-paper-fit": "depth-paper-fit",
+    "per-step-0.25-median": "depth-median",
+    "per-step-0.25-surfel": "depth-surfel",
+    "per-step-0.25-surfel-robust": "depth-surfel-robust",
+    "per-step-0.25-surfel-turn-robust": "depth-surfel-turn-robust",
 }
 COLUMNS = ["test_psnr", "anchors", "Acc", "Comp", "CD", "Prec", "Recall", "F1"]
 
@@ -94,7 +96,7 @@ def table(results: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", action="append", default=[], metavar="NAME=PATH")
-    ap.add_argument("--variants", nargs="+", default=["off", "surfel"], choices=sorted(VARIANTS))
+    ap.add_argument("--variants", nargs="+", default=["off", "sfm"], choices=sorted(VARIANTS))
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--voxel-size", type=float, default=0.02)

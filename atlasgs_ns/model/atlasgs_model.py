@@ -38,17 +38,23 @@ class LossWeights:
     """Weights and start steps of the training objective (paper eq. 6)."""
 
     ssim_lambda: float = 0.2
-    depth: float = 0.25
+    depth: float = 2.5
+    """Ten times the paper's 0.25: the paper sums the squared residual over the pixels, ours is the mean of the
+    relative residual, so its 0.25 is a far weaker term here; measured better at 2.5 than at 0.25 (BENCHMARKS.md,
+    "Monocular depth prior")."""
     depth_start: int = 0
     depth_norm: Literal["l2", "l1"] = "l2"
     """Penalty on the relative residual of the aligned depth prior (l2: squared, l1: absolute)."""
     depth_form: losses.DepthForm = "blended"
     """What the depth prior supervises: "blended", the rendered depth of each pixel (paper eq. 8); "surfel",
     every surfel's own depth along each ray, weighted by its blending weight; "median", the median depth."""
-    depth_fit: losses.DepthFit = "prior_to_render"
-    """How each image's prior is mapped to the render's depth: "prior_to_render" fits scale and shift to the
-    render every step; "render_to_prior" the paper's eq. 8 direction (blended/median only); "sfm" the image's
-    fixed alignment to the SfM depths, fitted once by the dataparser (per-step fit where it has none)."""
+    depth_fit: losses.DepthFit = "sfm"
+    """How each image's prior is mapped to the render's depth: "sfm" (default, beyond the paper) by the image's
+    fixed alignment to the SfM depths, fitted once by the dataparser (per-step fit where it has none);
+    "prior_to_render" fits scale and shift to the render every step; "render_to_prior" is the paper's eq. 8
+    direction of that fit (blended/median only). A fit to the render cannot see a wall or ceiling in front of
+    its true place (losses.mono_depth_loss says why), so the per-step forms leave textureless surfaces where
+    they drifted."""
     depth_orientation_grad: bool = False
     """Let the depth loss turn surfels (gradient through the rasterizer's own ray-splat depth). Off: its
     gradient reaches centres (along their normals) and opacities only: model/depth_planes.py says why."""
