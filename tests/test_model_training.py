@@ -150,3 +150,22 @@ def test_resume_of_a_finished_run_trains_nothing_and_keeps_its_checkpoint(traine
         again.train()
     assert again._start_step == STEPS and not list(again.checkpoint_dir.glob("step-*.ckpt"))
     assert sorted(p.name for p in ckpt_dir.glob("step-*.ckpt")) == before
+
+
+def test_the_depth_loss_gets_each_training_images_fixed_prior_alignment(trained):
+    """The presets' depth term maps each image's prior by its alignment to the SfM depths (the dataparser's), so
+    the loss must receive the alignment of the batch's own image, and none when scoring held-out images."""
+    pipeline = trained["trainer"].pipeline
+    model = pipeline.model
+    assert model.config.losses.depth_fit == "sfm" and model.config.losses.depth > 0
+    meta = pipeline.datamanager.train_dataparser_outputs.metadata["atlasgs_scene"]
+    assert bool(meta.prior_alignment.usable.all())
+    model.train()
+    for _ in range(3):
+        _, batch = pipeline.datamanager.next_train(0)
+        got = model._prior_alignment_of(batch)
+        index = int(batch["image_idx"])
+        assert torch.equal(got["fixed_scale_shift"], meta.prior_alignment.scale_shift[index]) and bool(got["fixed_usable"])
+    model.eval()
+    assert model._prior_alignment_of(batch) == {}
+    model.train()
