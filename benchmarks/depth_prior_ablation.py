@@ -27,10 +27,10 @@ from compare_methods import NO_EVAL, train_export_evaluate  # noqa: E402
 # ablation name -> variant of atlasgs_ns/presets/variants.json (None: the preset's own depth term)
 VARIANTS = {
     "off": "no-depth",
-    "sfm": None,  # the default: each prior mapped by its fixed alignment to the SfM depths, weight 2.5
+    "sfm": None,  # the default: each prior mapped by its fixed alignment to the SfM depths, weight 10
     "sfm-0.25": "depth-sfm-0.25",
-    "sfm-10": "depth-10",
-    "per-step": "depth-per-step",  # scale and shift fitted to the render every step (the paper's form), 2.5
+    "sfm-2.5": "depth-2.5",
+    "per-step": "depth-per-step",  # scale and shift fitted to the render every step (the paper's form), 10
     "per-step-0.25": "depth-per-step-0.25",  # the form every preset had before (blended depth, weight 0.25)
     # forms of per-step-0.25 measured before: the gradient through the rasterizer's ray-splat depth
     # (orientation included), the paper's fit direction, the median / every surfel's depth, a robust fit

@@ -38,9 +38,9 @@ class LossWeights:
     """Weights and start steps of the training objective (paper eq. 6)."""
 
     ssim_lambda: float = 0.2
-    depth: float = 2.5
-    """Ten times the paper's 0.25: the paper sums the squared residual over the pixels, ours is the mean of the
-    relative residual, so its 0.25 is a far weaker term here; measured better at 2.5 than at 0.25 (BENCHMARKS.md,
+    depth: float = 10.0
+    """40 times the paper's 0.25: the paper sums the squared residual over the pixels, ours is the mean of the
+    relative residual, so its 0.25 is a far weaker term here; measured best at 10 of 0.25, 2.5 and 10 (BENCHMARKS.md,
     "Monocular depth prior")."""
     depth_start: int = 0
     depth_norm: Literal["l2", "l1"] = "l2"
