@@ -9,7 +9,7 @@ import torch
 import pytest
 
 from atlasgs_ns.data.colmap_model import read_colmap_model
-from atlasgs_ns.data.prior_seeds import depth_prior_seed_points, robust_affine_fit, thin_to_cells
+from atlasgs_ns.data.prior_seeds import depth_prior_seed_points, robust_affine_fit, sfm_references, thin_to_cells
 from scene_factory import CABINET_MAX, CABINET_MIN, ROOM_MAX, ROOM_MIN
 
 
@@ -157,14 +157,14 @@ def test_dataparser_aligns_each_training_prior_to_the_normalised_depth(make_tiny
     assert alignment.scale_shift.shape == (4, 2) and bool(alignment.usable.all())
     model = read_colmap_model(scene / "sparse" / "0")
     views = sorted(model.views, key=lambda v: v.name)
+    row_of_id = {int(pid): row for row, pid in enumerate(model.point_ids)}
     for i, (view, path) in enumerate(zip(views, meta.priors.depth)):
         prior, valid = contract.read_depth_prior(path, (view.height, view.width))
         a, b = alignment.scale_shift[i].tolist()
-        xy, z = view.keypoints_xy[view.keypoint_point_ids >= 0], None
-        rows = np.array([list(model.point_ids).index(p) for p in view.keypoint_point_ids[view.keypoint_point_ids >= 0]])
-        cam = model.points_xyz[rows] @ view.world_to_camera[:3, :3].T + view.world_to_camera[:3, 3]
+        xy, z = sfm_references(view, model.points_xyz, row_of_id)
         px = np.clip(np.floor(xy).astype(int), 0, [view.width - 1, view.height - 1])
         ok = valid[px[:, 1], px[:, 0]]
         predicted = a * prior[px[ok, 1], px[ok, 0]] + b
-        assert np.median(np.abs(predicted - outputs.dataparser_scale * cam[ok, 2]) / (outputs.dataparser_scale * cam[ok, 2])) < 0.02
+        true = outputs.dataparser_scale * z[ok]
+        assert np.median(np.abs(predicted - true) / true) < 0.02
     assert parser.get_dataparser_outputs("test").metadata["atlasgs_scene"].prior_alignment is None

@@ -171,8 +171,8 @@ def mono_depth_loss(
     """
     mask = prior_valid & render_valid
     iterations = 3 if robust_fit else 0
+    fixed = fixed_scale_shift if fit == "sfm" else None
     if form == "surfel":
-        fixed = fixed_scale_shift if fit == "sfm" else None
         tau, ok = aligned_prior_inverse_depth(depth, prior, mask, prior_kind, iterations, fixed, fixed_usable)
         if alpha is None or inverse_depth is None or inverse_depth_square is None:
             raise ValueError("mono_depth_loss form 'surfel' needs alpha, inverse_depth and inverse_depth_square")
@@ -193,7 +193,7 @@ def mono_depth_loss(
         residual = (a * d + b) - p
         scale = _masked_mean(p.abs(), flat).clamp_min(1e-6)
     else:
-        a, b = prior_to_render_fit(p, d, m, iterations, fixed_scale_shift if fit == "sfm" else None, fixed_usable)
+        a, b = prior_to_render_fit(p, d, m, iterations, fixed, fixed_usable)
         residual = d - (a * p + b)
         scale = _masked_mean(d.detach().abs(), flat).clamp_min(1e-6)  # relative error: disparity and depth alike
     relative = residual / scale
