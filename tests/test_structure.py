@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from atlasgs_ns.atlanta.frames import PlaneEstimate
+from atlasgs_ns.data import contract
 from atlasgs_ns.data.synth.layout import make_room
 from atlasgs_ns.data.synth.world import WorldTransform
 from atlasgs_ns.eval.depth_render import PinholeCamera, render_depth
@@ -409,6 +410,49 @@ def test_eval_structure_scores_known_errors(make_tiny_scene, tmp_path):
               abs(json.loads((run / "structure.json").read_text())["wall_segments"][w["pred_index"]]["normal"][0]) > 0.9]
     assert sorted(round(w["offset_error_m"], 3) for w in x_wall) == [0.0, 0.03]
     assert m["labels_3d"]["accuracy_pct"]["floor"] == pytest.approx(0.0)
+
+
+def _write_true_depth(scene: Path) -> None:
+    """gt/depth/<stem>.npy: z-depth of the true mesh at the label maps' size, as the generator writes it."""
+    import open3d as o3d
+
+    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.eval.eval_structure import _sparse_rays
+
+    gt = read_mesh(scene / "gt" / "mesh.ply")
+    raycast = o3d.t.geometry.RaycastingScene()
+    raycast.add_triangles(o3d.core.Tensor(gt.vertices.astype(np.float32)), o3d.core.Tensor(gt.faces.astype(np.uint32)))
+    (scene / "gt" / "depth").mkdir()
+    for view in read_colmap_model(scene / "sparse" / "0").views:
+        stem = Path(view.name).stem
+        hw = contract.peek_map_hw(contract.list_map_files(scene / "gt" / "semantics")[stem])
+        t = raycast.cast_rays(o3d.core.Tensor(_sparse_rays(view, hw)))["t_hit"].numpy().reshape(hw)
+        np.save(scene / "gt" / "depth" / f"{stem}.npy", np.where(np.isfinite(t), t, 0.0).astype(np.float32))
+
+
+def test_labels_on_the_surface_leave_out_what_the_geometry_misses(make_tiny_scene, tmp_path):
+    """A mesh without the cabinet, everything else labelled right: the rays through the cabinet meet the
+    wall and floor behind it, so 'other' fails in the views, but not where the mesh has the true surface;
+    a wrong label on the right surface counts in both."""
+    from atlasgs_ns.eval.eval_structure import evaluate_structure
+
+    scene = _box_scene(make_tiny_scene)
+    _write_true_depth(scene)
+    gt = read_mesh(scene / "gt" / "mesh.ply")
+    labels = np.load(scene / "gt" / "face_labels.npy")
+    planes = PlaneEstimate(np.array([0, 0, 1.0]), 0.0, 2.5)
+    exact = evaluate_structure(_export_of(gt, labels, planes, tmp_path / "exact"), scene)["labels_in_views"]
+    assert exact["on_surface_pct_of_covered"] > 99.0
+    assert exact["mesh_labels_on_surface_pct"]["other"] == pytest.approx(exact["mesh_labels_pct"]["other"], abs=1.0)
+    room = labels != OTHER
+    no_cabinet = gt.select_faces(room)
+    m = evaluate_structure(_export_of(no_cabinet, labels[room], planes, tmp_path / "room"), scene)["labels_in_views"]
+    assert m["mesh_labels_pct"]["other"] < 5.0  # every cabinet pixel now shows wall or floor
+    assert m["on_surface_pct_of_covered"] < exact["on_surface_pct_of_covered"] - 1.0
+    assert m["mesh_labels_on_surface_pct"]["wall"] == pytest.approx(exact["mesh_labels_on_surface_pct"]["wall"], abs=0.5)
+    wrong = np.where(labels == FLOOR, OTHER, labels)
+    w = evaluate_structure(_export_of(gt, wrong, planes, tmp_path / "wrong"), scene)["labels_in_views"]
+    assert w["mesh_labels_on_surface_pct"]["floor"] < 1.0 and w["mesh_labels_pct"]["floor"] < 1.0
 
 
 def test_eval_structure_counts_the_directions_the_cameras_see(make_tiny_scene, tmp_path):

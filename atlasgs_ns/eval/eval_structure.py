@@ -17,7 +17,10 @@ Metrics (all in the frame and units of sparse/0):
 - labels: per-class accuracy (recall) of the mesh labels, (a) in 3D: each exported face's label against
   the label of the nearest true face (faces within 5 cm of the truth, weighted by area); (b) in the
   views: the exported mesh ray-cast into every sparse/0 camera against gt/semantics/, beside the input
-  pseudo-labels semantics/ on the same pixels.
+  pseudo-labels semantics/ on the same pixels; (c) in the views on the surface: (b) restricted to the
+  pixels where the mesh's hit lies within LABEL_DISTANCE_M of the true depth (gt/depth/), so that a
+  pixel where the ray meets the wrong surface (a furniture silhouette the mesh misses) counts against
+  the geometry, scored by the mesh metrics, and not against the labels.
 """
 
 from __future__ import annotations
@@ -253,8 +256,10 @@ def labels_in_views(mesh: TriangleMesh, scene: Path) -> dict:
     raycast = o3d.t.geometry.RaycastingScene()
     raycast.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
     face_labels = face_probs(mesh).argmax(1)
+    depth_files = {path.stem: path for path in sorted((scene / "gt" / "depth").glob("*.npy"))}  # optional
     ours, pseudo = ConfusionMatrix(), ConfusionMatrix()
-    used = 0
+    ours_on_surface, pseudo_on_surface = ConfusionMatrix(), ConfusionMatrix()
+    used = with_depth = 0
     for view in sorted(model.views, key=lambda v: v.name):
         stem = Path(view.name).stem
         if stem not in gt_files or stem not in pseudo_files:
@@ -267,15 +272,30 @@ def labels_in_views(mesh: TriangleMesh, scene: Path) -> dict:
 
             given = resize_labels(given, truth.shape)
         rays = _sparse_rays(view, hw).reshape(hw[0], hw[1], 6)
-        ids = raycast.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy().astype(np.int64)
+        cast = raycast.cast_rays(o3d.core.Tensor(rays))
+        ids = cast["primitive_ids"].numpy().astype(np.int64)
         hit = ids != o3d.t.geometry.RaycastingScene.INVALID_ID
         rendered = np.where(hit, face_labels[np.where(hit, ids, 0)], 0)
         ours.add(truth.astype(np.int64), rendered, hit)
         pseudo.add(truth.astype(np.int64), given.astype(np.int64), hit)
         used += 1
+        if stem in depth_files:
+            true_depth = np.load(depth_files[stem])
+            if true_depth.shape != hw:
+                raise TruthError(f"{depth_files[stem]}: depth map {true_depth.shape} does not match its label map {hw}")
+            on_surface = hit & (true_depth > 0) & (np.abs(cast["t_hit"].numpy() - true_depth) <= LABEL_DISTANCE_M)
+            ours_on_surface.add(truth.astype(np.int64), rendered, on_surface)
+            pseudo_on_surface.add(truth.astype(np.int64), given.astype(np.int64), on_surface)
+            with_depth += 1
     if used == 0:
         raise TruthError(f"{gt_dir}: no label map matches an image of the COLMAP model")
-    return {"mesh_labels_pct": _per_class(ours.matrix), "pseudo_labels_pct": _per_class(pseudo.matrix), "views": used}
+    result = {"mesh_labels_pct": _per_class(ours.matrix), "pseudo_labels_pct": _per_class(pseudo.matrix), "views": used}
+    if with_depth:  # t_hit is z-depth: the rays' directions have camera z = 1
+        result.update({"mesh_labels_on_surface_pct": _per_class(ours_on_surface.matrix),
+                       "pseudo_labels_on_surface_pct": _per_class(pseudo_on_surface.matrix),
+                       "on_surface_pct_of_covered": 100.0 * ours_on_surface.matrix.sum() / max(ours.matrix.sum(), 1),
+                       "views_with_depth": with_depth})
+    return result
 
 
 def evaluate_structure(run_dir: Path, scene: Path) -> dict:
@@ -352,10 +372,16 @@ def format_table(m: dict) -> str:
     rows = []
     if "labels_3d" in m:
         rows.append(("mesh (3D, area)", m["labels_3d"]["accuracy_pct"]))
-    rows += [("mesh (in views)", m["labels_in_views"]["mesh_labels_pct"]),
-             ("pseudo-labels", m["labels_in_views"]["pseudo_labels_pct"])]
+    views = m["labels_in_views"]
+    rows += [("mesh (in views)", views["mesh_labels_pct"]), ("pseudo-labels", views["pseudo_labels_pct"])]
+    if "mesh_labels_on_surface_pct" in views:
+        rows += [("mesh (on surface)", views["mesh_labels_on_surface_pct"]),
+                 ("pseudo (on surface)", views["pseudo_labels_on_surface_pct"])]
     for name, row in rows:
         lines.append(f"  {name:<20} " + " ".join(f"{row[n]:8.2f}" for n in names))
+    if "on_surface_pct_of_covered" in views:
+        lines.append(f"  on surface: the {views['on_surface_pct_of_covered']:.1f} % of the covered pixels where the mesh lies "
+                     f"within {LABEL_DISTANCE_M * 100:g} cm of the true depth")
     return "\n".join(lines)
 
 
