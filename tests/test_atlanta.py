@@ -19,7 +19,8 @@ import torch
 from atlasgs_ns.atlanta import (
     PlaneEstimate, PlaneIndicators, PlaneInitConfig, PlaneInitWarning, estimate_planes, estimate_wall_directions,
     fit_plane_ransac, indicator_structure_loss_3d, init_from_sfm, maybe_reinitialise, planes_to_normalised,
-    planes_to_original, structure_loss_2d, structure_loss_3d, vote_labels_from_observations, wall_direction_loss,
+    plane_offset_loss_2d, planes_to_original, structure_loss_2d, structure_loss_3d, vote_labels_from_observations,
+    wall_direction_loss,
 )
 from atlasgs_ns.atlanta.frames import directions_to_original, points_to_normalised
 from atlasgs_ns.atlanta.ransac import open3d_available
@@ -460,6 +461,75 @@ def test_loss_2d_zero_on_structure_and_monotone(room):
         assert 0 < values[0][k] < values[1][k] < values[2][k]
     with pytest.raises(ValueError, match=r"\[H, W, 4\]"):
         structure_loss_2d(g, torch.tensor(R_wc), n_w, p_w[..., :3])
+
+
+def looking_down(height_m: float):
+    """A camera [viewmat 4x4, K 3x3] at height_m above the origin looking straight down (normalised frame)."""
+    viewmat = torch.eye(4, dtype=torch.float64)
+    viewmat[:3, :3] = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
+    viewmat[2, 3] = height_m * SCALE
+    K = torch.tensor([[10.0, 0.0, 4.0], [0.0, 10.0, 3.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    return viewmat, K
+
+
+def test_plane_offset_loss_2d_zero_on_the_rendered_plane_and_linear_off_it():
+    g = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    points = torch.zeros(6, 8, 3, dtype=torch.float64)
+    points[..., 2] = 2.5 * SCALE
+    probs = torch.full((6, 8, 4), 0.1, dtype=torch.float64)
+    probs[..., 3] = 0.7
+    probs[:, :4] = torch.tensor([0.1, 0.1, 0.7, 0.1], dtype=torch.float64)
+    points[:, :4, 2] = 0.0  # left half floor at 0, right half ceiling at 2.5 m
+    valid = torch.ones(6, 8, dtype=torch.bool)
+    valid[0] = False
+    on = plane_offset_loss_2d(g, torch.tensor(0.0), torch.tensor(2.5 * SCALE), points, probs, valid, length_unit=SCALE)
+    assert float(on["total"]) < 1e-12 and set(on) == {"floor_plane", "ceiling_plane", "total"}
+    off = plane_offset_loss_2d(g, torch.tensor(-0.04 * SCALE), None, points, probs, valid, length_unit=SCALE)
+    assert set(off) == {"floor_plane", "total"}
+    assert float(off["floor_plane"]) == pytest.approx(0.7 * 0.04 * 20 / 40, rel=1e-6)  # 20 of 40 valid pixels
+    with pytest.raises(ValueError, match=r"\[H, W, 4\]"):
+        plane_offset_loss_2d(g, None, None, points, probs[..., :3], valid)
+
+
+@pytest.mark.parametrize("offsets_from", ["render", "surfels"])
+def test_floor_offset_settles_on_the_rendered_floor_not_under_it(offsets_from):
+    """200 floor surfels on the floor and 300 occluded ones 5 cm beneath it (invisible in the render): the
+    paper's joint L_3D puts the floor at the surfels' median, under the floor; learning the offset from the
+    rendered floor puts it on the floor, and L_3D then moves no offset."""
+    from types import SimpleNamespace
+
+    from atlasgs_ns.model.structure import StructureConfig, StructureTerms
+
+    planes = PlaneIndicators(has_ceiling=False)
+    planes.load_estimate(PlaneEstimate(gravity=np.array([0.0, 0.0, 1.0]), floor_offset=0.1 * SCALE, ceiling_offset=None))
+    planes.double()
+    terms = StructureTerms(planes, StructureConfig(plane_offsets_from=offsets_from),
+                           SimpleNamespace(dataparser_scale=SCALE, dataparser_transform=None, camera_centres=torch.zeros(1, 3)))
+    rng = np.random.default_rng(0)
+    heights = np.concatenate([np.zeros(200), np.full(300, -0.05)])
+    means = torch.tensor(np.stack([rng.uniform(-1, 1, 500), rng.uniform(-1, 1, 500), heights], 1) * SCALE)
+    quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64).expand(500, 4)  # normal along z
+    probs = torch.tensor([[0.05, 0.05, 0.85, 0.05]], dtype=torch.float64).expand(500, 4)
+    viewmat, K = looking_down(1.5)
+    depth = torch.full((6, 8, 1), 1.5 * SCALE, dtype=torch.float64)  # every pixel sees the floor at 0
+    pixel_probs = torch.tensor([0.05, 0.05, 0.85, 0.05], dtype=torch.float64).expand(6, 8, 4)
+    valid = torch.ones(6, 8, dtype=torch.bool)
+
+    if offsets_from == "render":
+        terms.loss_3d(means, quats, probs).backward()
+        assert planes.floor_offset.grad is None or float(planes.floor_offset.grad) == 0.0
+    else:
+        assert terms.loss_offsets(depth, viewmat, K, pixel_probs, valid) is None
+    optimizer = torch.optim.Adam([planes.floor_offset], lr=1e-3)
+    for _ in range(400):
+        optimizer.zero_grad()
+        loss = terms.loss_3d(means, quats, probs)
+        offsets = terms.loss_offsets(depth, viewmat, K, pixel_probs, valid)
+        (loss if offsets is None else loss + offsets).backward()
+        optimizer.step()
+    floor_height_m = -float(planes.floor_offset.detach()) / SCALE
+    expected = 0.0 if offsets_from == "render" else -0.05
+    assert floor_height_m == pytest.approx(expected, abs=0.004)
 
 
 # ------------------------------------------------------------------------------------ wall directions

@@ -1,4 +1,5 @@
-"""Atlanta-world structure losses: L_3D on surfels and L_2D on depth-derived normals (paper eqs. 7, 8).
+"""Atlanta-world structure losses: L_3D on surfels and L_2D on depth-derived normals (paper eqs. 7, 8), and
+the floor / ceiling plane terms on the rendered surface that the plane offsets learn from (beyond the paper).
 
 Membership: a surfel / pixel belongs to the set of its argmax class (M_perp: wall; M_par: floor or
 ceiling; M_f: floor; M_c: ceiling) and is weighted by its probability (wall term: p_wall; parallel
@@ -98,6 +99,40 @@ def structure_loss_2d(
     horizontal_set = ok & ((label == FLOOR) | (label == CEILING))
     horizontal = torch.where(horizontal_set, (p[..., FLOOR] + p[..., CEILING]) * (1.0 - cos), zero).sum() / count
     return {"wall_normal": wall, "horizontal_normal": horizontal, "total": wall + horizontal}
+
+
+def plane_offset_loss_2d(
+    gravity: Float[Tensor, "3"],
+    floor_offset: Optional[Tensor],
+    ceiling_offset: Optional[Tensor],
+    points: Float[Tensor, "H W 3"],
+    probs: Float[Tensor, "H W 4"],
+    valid: Tensor,
+    *,
+    length_unit: float = 1.0,
+) -> Dict[str, Tensor]:
+    """Plane terms of one image on its rendered surface: floor pixels p_f |d_f + n_g.x|, ceiling pixels
+    p_c |d_c - n_g.x| (x: the pixel's rendered point, world frame), each a mean over the valid [H, W]
+    pixels like structure_loss_2d. Pass points and gravity detached to let only the offsets learn from
+    it (the indicators then sit on the surface the model renders); None offsets leave their term out."""
+    if points.ndim != 3 or points.shape[-1] != 3 or probs.shape != points.shape[:2] + (4,):
+        raise ValueError(f"plane_offset_loss_2d: points {tuple(points.shape)} must be [H, W, 3] and probs "
+                         f"{tuple(probs.shape)} [H, W, 4]")
+    p = probs.detach()
+    label = p.argmax(-1)
+    ok = valid.bool()
+    count = ok.sum().clamp_min(1)
+    heights = points @ gravity
+    zero = heights.sum() * 0.0
+    terms: Dict[str, Tensor] = {}
+    if floor_offset is not None:
+        dist = (floor_offset + heights).abs() / length_unit
+        terms["floor_plane"] = torch.where(ok & (label == FLOOR), p[..., FLOOR] * dist, zero).sum() / count
+    if ceiling_offset is not None:
+        dist = (ceiling_offset - heights).abs() / length_unit
+        terms["ceiling_plane"] = torch.where(ok & (label == CEILING), p[..., CEILING] * dist, zero).sum() / count
+    terms["total"] = sum(terms.values(), zero)
+    return terms
 
 
 def indicator_structure_loss_3d(

@@ -258,7 +258,8 @@ class AtlasGSModel(Model):
         if self.training:
             self.config.growth.step_pre_backward(self.growth_state, self.step, GrowthPass(surfels, out))
             extra = {"surfel_means": surfels.means, "surfel_quats": surfels.quats,
-                     "surfel_semantic_probs": semantic_probs, "world_to_camera_rotation": cam.viewmat[:3, :3]}
+                     "surfel_semantic_probs": semantic_probs, "world_to_camera_rotation": cam.viewmat[:3, :3],
+                     "world_to_camera": cam.viewmat, "intrinsics": cam.K}
         else:  # display maps for the viewer and logged images; no training step needs them
             extra = {"normals_rgb": F.normalize(out.normals, dim=-1) * 0.5 + 0.5,
                      "semantics_colormap": semantic_colormap(semantics, alpha)}
@@ -371,6 +372,10 @@ class AtlasGSModel(Model):
                                 compiled=self.config.rasterizer.compile)
             if l3d is not None:
                 out["structure_3d_loss"] = weight * l3d
+            offsets = terms.loss_offsets(outputs["depth"], outputs["world_to_camera"], outputs["intrinsics"],
+                                         outputs["semantics_probs"], outputs["accumulation"].detach() > 0.5)
+            if offsets is not None:
+                out["structure_plane_offsets_loss"] = weight * offsets
         if terms.active_2d(self.step):
             l2d = terms.loss_2d(outputs["world_to_camera_rotation"], outputs["depth_normals"], outputs["semantics_probs"],
                                 compiled=self.config.rasterizer.compile)

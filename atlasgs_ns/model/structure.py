@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
-from typing import Dict, Optional
+from typing import Dict, Literal, Optional
 
 import torch
 import torch.nn.functional as F
@@ -15,11 +15,12 @@ from torch import Tensor
 
 from atlasgs_ns.atlanta.frames import planes_to_original
 from atlasgs_ns.atlanta.init import PlaneInitConfig, init_from_sfm, maybe_reinitialise
-from atlasgs_ns.atlanta.losses import structure_loss_2d, structure_loss_3d
+from atlasgs_ns.atlanta.losses import plane_offset_loss_2d, structure_loss_2d, structure_loss_3d
 from atlasgs_ns.atlanta.planes import PlaneIndicators
 from atlasgs_ns.atlanta.wall_directions import estimate_wall_directions, to_tensor, wall_direction_loss
 from atlasgs_ns.compiled import maybe_compiled
 from atlasgs_ns.data.scene_metadata import SceneMetadata
+from atlasgs_ns.render.depth_normals import depth_to_points
 from atlasgs_ns.render.projection import quat_to_rotmat
 
 
@@ -35,6 +36,13 @@ class StructureConfig:
     reinit_every: int = 2000
     """From start_3d on, compare the indicators with the semantic Gaussians this often (and re-initialise
     on disagreement, paper appendix)."""
+    plane_offsets_from: Literal["render", "surfels"] = "render"
+    """What the floor and ceiling offsets learn from. "surfels" (paper eq. 7): L_3D's plane terms move the
+    offsets and the surfels alike, so the offsets settle on the median of all floor / ceiling surfels,
+    the occluded ones under the rendered surface included (measured: 0.6 to 1.8 cm below the rendered
+    floor and 3 to 4 cm above the rendered ceiling on the small scene). "render" (beyond the paper): the
+    offsets learn from the same plane terms on the training view's rendered surface (depth and gravity
+    detached), and L_3D pulls the surfels onto them with the offsets detached."""
     wall_direction_weight: float = 0.0
     """Beyond the paper: pull wall surfels onto the estimated dominant wall directions (0 = off)."""
     init: PlaneInitConfig = field(default_factory=PlaneInitConfig)
@@ -111,13 +119,33 @@ class StructureTerms:
         planes = self.planes
         if not planes.gravity_ok:
             return None
+        offsets = planes.valid_offsets()
+        if self.config.plane_offsets_from == "render":
+            offsets = tuple(None if o is None else o.detach() for o in offsets)
         total = maybe_compiled(structure_3d_total, compiled, dynamic=True)(
-            planes.gravity_raw, *planes.valid_offsets(), means, quats, probs, self.scale)
+            planes.gravity_raw, *offsets, means, quats, probs, self.scale)
         if self.config.wall_direction_weight > 0 and self.wall_directions is not None:
             normals = surfel_normals_world(quats)
             total = total + self.config.wall_direction_weight * wall_direction_loss(
                 normals, probs.detach(), self.wall_directions.to(normals))
         return total
+
+    def loss_offsets(self, depth: Float[Tensor, "H W 1"], world_to_camera: Float[Tensor, "4 4"],
+                     K: Float[Tensor, "3 3"], pixel_probs: Float[Tensor, "H W 4"], valid: Tensor) -> Optional[Tensor]:
+        """The floor / ceiling offsets' plane terms on one rendered view (plane_offsets_from == "render");
+        None when no offset is valid or the offsets learn from the surfels."""
+        planes = self.planes
+        offsets = planes.valid_offsets()
+        if self.config.plane_offsets_from != "render" or not planes.gravity_ok or all(o is None for o in offsets):
+            return None
+        camera_points = depth_to_points(depth.detach(), K)
+        rotation, translation = world_to_camera[:3, :3], world_to_camera[:3, 3]
+        world_points = (camera_points - translation) @ rotation  # R^T (x_cam - t), row-wise
+        probs = pixel_probs.detach()
+        probs = probs / probs.sum(-1, keepdim=True).clamp_min(1e-6)
+        valid = valid.reshape(depth.shape[:2]) & (depth.detach()[..., 0] > 0)
+        return plane_offset_loss_2d(planes.gravity.detach(), *offsets, world_points, probs, valid,
+                                    length_unit=self.scale)["total"]
 
     def loss_2d(self, world_to_camera_rotation: Tensor, depth_normals: Tensor, pixel_probs: Tensor,
                 compiled: bool = False) -> Optional[Tensor]:
