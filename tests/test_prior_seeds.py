@@ -9,7 +9,8 @@ import torch
 import pytest
 
 from atlasgs_ns.data.colmap_model import read_colmap_model
-from atlasgs_ns.data.prior_seeds import depth_prior_seed_points, robust_affine_fit, sfm_references, thin_to_cells
+from atlasgs_ns.data.prior_seeds import (cloud_references, depth_prior_seed_points, robust_affine_fit, sfm_references,
+                                        thin_to_cells)
 from scene_factory import CABINET_MAX, CABINET_MIN, ROOM_MAX, ROOM_MIN
 
 
@@ -113,6 +114,25 @@ def test_views_without_sfm_points_are_aligned_to_the_seeds_of_the_others(make_ti
     assert np.percentile(_distance_to_scene(xyz), 99) < 0.005
     alone, _, none_aligned = depth_prior_seed_points(model, views[1:2], priors[1:2], images[1:2], "depth", 4)
     assert len(alone) == 0 and none_aligned == [None]  # nothing to align to: no seeds, no guess
+
+
+def test_cloud_references_take_the_middle_of_the_front_surface_not_its_nearest_point():
+    """A plane 2 m in front of the camera whose seeds scatter by +-4 % of the depth, a second plane 3 m away
+    behind it: each block's reference depth is the front plane's, unbiased by the scatter."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(0)
+    K = np.array([[50.0, 0.0, 32.0], [0.0, 50.0, 24.0], [0.0, 0.0, 1.0]])
+    view = SimpleNamespace(world_to_camera=np.eye(4), K=K, width=64, height=48)
+    pix = np.stack([rng.uniform(1, 63, 20000), rng.uniform(1, 47, 20000)], 1)
+    rays = np.concatenate([(pix - K[:2, 2]) / 50.0, np.ones((20000, 1))], 1)
+    front = rays[:12000] * (2.0 * (1 + rng.uniform(-0.04, 0.04, 12000)))[:, None]
+    behind = rays[12000:] * 3.0
+    xy, z = cloud_references(view, np.concatenate([front, behind]))
+    assert len(z) == 8 * 6  # one reference per 8-pixel block
+    assert np.all(z < 2.1) and abs(np.median(z) - 2.0) < 0.01
+    nearest = cloud_references(view, np.concatenate([front, behind]), front_layer=0.0)[1]  # the nearest point
+    assert np.median(nearest) < 1.93
 
 
 def test_the_model_builds_anchors_from_sfm_points_and_seeds(make_tiny_scene, tmp_path):

@@ -104,9 +104,19 @@ def sfm_references(view: ColmapView, points_xyz: np.ndarray, row_of_id: dict) ->
     return xy, cam[:, 2]
 
 
-def cloud_references(view: ColmapView, cloud: np.ndarray, cell: int = 8) -> Tuple[np.ndarray, np.ndarray]:
-    """(xy [M,2], z [M]) of the nearest point of `cloud` in each `cell`-pixel block of the view (a coarse
-    z-buffer, so surfaces hidden behind others mostly drop out), at the block's nearest point."""
+FRONT_LAYER = 0.2
+"""cloud_references: the points of a block within this fraction of its nearest point's depth form its front
+surface (the views' seeds of one surface scatter by a few per cent of the depth; a surface behind lies further).
+Small scene, ceiling of the views aligned to the cloud: -3.0 cm at 0.05, -1.7 at 0.1, -1.4 at 0.2 and 0.3."""
+
+
+def cloud_references(view: ColmapView, cloud: np.ndarray, cell: int = 8,
+                     front_layer: float = FRONT_LAYER) -> Tuple[np.ndarray, np.ndarray]:
+    """(xy [M,2], z [M]) of each `cell`-pixel block of the view that `cloud` reaches: the median-depth point of
+    the block's front surface (the points within `front_layer` x depth of its nearest one), so surfaces hidden
+    behind it drop out (a coarse z-buffer). The nearest point itself would be biased towards the camera by the
+    seeds' scatter: on the small scene the ceiling seeds of the 11 views aligned that way came out 3.4 cm low
+    (1.4 cm with the front surface's median), against 0.4 cm for the 21 views aligned to their own SfM points."""
     cam = cloud @ view.world_to_camera[:3, :3].T + view.world_to_camera[:3, 3]
     cam = cam[cam[:, 2] > 1e-6]
     pix = cam @ view.K.T
@@ -118,9 +128,12 @@ def cloud_references(view: ColmapView, cloud: np.ndarray, cell: int = 8) -> Tupl
     blocks_x = (view.width + cell - 1) // cell
     block = (xy[:, 1] // cell).astype(np.int64) * blocks_x + (xy[:, 0] // cell).astype(np.int64)
     order = np.lexsort((z, block))  # by block, nearest first
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = block[order][1:] != block[order][:-1]
-    chosen = order[first]
+    block_sorted, z_sorted = block[order], z[order]
+    starts = np.flatnonzero(np.r_[True, block_sorted[1:] != block_sorted[:-1]])
+    group = np.cumsum(np.r_[True, block_sorted[1:] != block_sorted[:-1]]) - 1
+    in_front = z_sorted <= z_sorted[starts][group] * (1.0 + front_layer)  # a prefix of each block's run
+    front_count = np.bincount(group, weights=in_front).astype(np.int64)
+    chosen = order[starts + (front_count - 1) // 2]
     return xy[chosen], z[chosen]
 
 
