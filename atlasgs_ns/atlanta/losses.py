@@ -33,6 +33,20 @@ from .planes import PlaneIndicators
 WALL, FLOOR, CEILING = 1, 2, 3
 
 
+def _plane_terms(heights: Tensor, probs: Tensor, label: Tensor, member: Tensor, count, floor_offset: Optional[Tensor],
+                 ceiling_offset: Optional[Tensor], length_unit: float, zero: Tensor) -> Dict[str, Tensor]:
+    """floor_plane / ceiling_plane: sum over the `member` elements of their class, p_f |d_f + h| and
+    p_c |d_c - h| (h: height along n_g, in length_unit), divided by `count`; None offsets are left out."""
+    terms: Dict[str, Tensor] = {}
+    if floor_offset is not None:
+        dist = (floor_offset + heights).abs() / length_unit
+        terms["floor_plane"] = torch.where(member & (label == FLOOR), probs[..., FLOOR] * dist, zero).sum() / count
+    if ceiling_offset is not None:
+        dist = (ceiling_offset - heights).abs() / length_unit
+        terms["ceiling_plane"] = torch.where(member & (label == CEILING), probs[..., CEILING] * dist, zero).sum() / count
+    return terms
+
+
 def structure_loss_3d(
     gravity: Float[Tensor, "3"],
     floor_offset: Optional[Tensor],
@@ -61,13 +75,8 @@ def structure_loss_3d(
         "wall_normal": (torch.where(is_wall, p[:, WALL] * cos, zero)).sum() / n,
         "horizontal_normal": (torch.where(horizontal, (p[:, FLOOR] + p[:, CEILING]) * (1.0 - cos), zero)).sum() / n,
     }
-    heights = means @ gravity
-    if floor_offset is not None:
-        dist = (floor_offset + heights).abs() / length_unit
-        terms["floor_plane"] = torch.where(is_floor, p[:, FLOOR] * dist, zero).sum() / n
-    if ceiling_offset is not None:
-        dist = (ceiling_offset - heights).abs() / length_unit
-        terms["ceiling_plane"] = torch.where(is_ceiling, p[:, CEILING] * dist, zero).sum() / n
+    terms.update(_plane_terms(means @ gravity, p, label, torch.ones_like(is_wall), n, floor_offset, ceiling_offset,
+                              length_unit, zero))
     terms["total"] = sum(terms.values(), zero)
     return terms
 
@@ -124,13 +133,7 @@ def plane_offset_loss_2d(
     count = ok.sum().clamp_min(1)
     heights = points @ gravity
     zero = heights.sum() * 0.0
-    terms: Dict[str, Tensor] = {}
-    if floor_offset is not None:
-        dist = (floor_offset + heights).abs() / length_unit
-        terms["floor_plane"] = torch.where(ok & (label == FLOOR), p[..., FLOOR] * dist, zero).sum() / count
-    if ceiling_offset is not None:
-        dist = (ceiling_offset - heights).abs() / length_unit
-        terms["ceiling_plane"] = torch.where(ok & (label == CEILING), p[..., CEILING] * dist, zero).sum() / count
+    terms = _plane_terms(heights, p, label, ok, count, floor_offset, ceiling_offset, length_unit, zero)
     terms["total"] = sum(terms.values(), zero)
     return terms
 
