@@ -224,6 +224,64 @@ def test_wall_directions_keep_close_buildings_apart_and_parallel_walls_together(
     assert len(wall_directions_record([wall(10.0, 1.0), wall(15.0, 1.0)], up, merge_deg=6.0)) == 1
 
 
+def _floor_wall(a: tuple, b: tuple, area: float = 1.0):
+    """A wall segment standing on the floor line a -> b (plan points), normal to the left of a -> b."""
+    from atlasgs_ns.structure_export.planes import WallSegment
+
+    up = np.array([0.0, 0.0, 1.0])
+    a3, b3 = np.array([a[0], a[1], 0.0]), np.array([b[0], b[1], 0.0])
+    normal = np.cross(up, (b3 - a3) / np.linalg.norm(b3 - a3))
+    along = np.cross(up, normal)  # as fit_wall_segments: gravity x normal
+    return WallSegment(normal=normal, offset=-float(normal @ a3), inlier_area=area, rms=0.0, num_cells=1,
+                       along=along, t_range=tuple(sorted((float(a3 @ along), float(b3 @ along)))))
+
+
+def _rotated(points, deg: float, shift=(0.0, 0.0)):
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return [(c * x - s * y + shift[0], s * x + c * y + shift[1]) for x, y in points]
+
+
+def test_wall_groups_join_a_rooms_walls_and_keep_buildings_apart():
+    """A room's four walls whose ends stop 10 cm short of its corners are one group; a building 3 m away is
+    another; two collinear walls 1 m apart along one line are two."""
+    from atlasgs_ns.structure_export.structure import wall_groups
+
+    up = np.array([0.0, 0.0, 1.0])
+    room = [_floor_wall((0.1, 0.0), (3.9, 0.0)), _floor_wall((4.0, 0.1), (4.0, 2.9)),
+            _floor_wall((3.9, 3.0), (0.1, 3.0)), _floor_wall((0.0, 2.9), (0.0, 0.1))]
+    building = [_floor_wall((7.0, 0.0), (9.0, 0.0)), _floor_wall((9.0, 0.0), (9.0, 2.0))]
+    groups = wall_groups(room + building, up, link=0.3)
+    assert len(set(groups[:4].tolist())) == 1 and len(set(groups[4:].tolist())) == 1 and groups[0] != groups[4]
+    assert len(set(wall_groups([_floor_wall((0, 0), (2, 0)), _floor_wall((3, 0), (5, 0))], up, 0.3).tolist())) == 2
+    assert len(set(wall_groups([_floor_wall((0, 0), (2, 0)), _floor_wall((1, -1), (1, 1))], up, 0.0).tolist())) == 1
+
+
+def test_wall_directions_are_merged_per_building():
+    """Two box buildings at yaws 1.8 deg apart keep four directions (merging across buildings needs 1 deg); one
+    building whose opposite facades are fitted 1.8 deg apart keeps one per pair; buildings 0.5 deg apart share."""
+    from atlasgs_ns.structure_export.structure import wall_directions_record, wall_groups
+
+    up = np.array([0.0, 0.0, 1.0])
+    square = [(0, 0), (4, 0), (4, 4), (0, 4)]
+
+    def box(deg: float, shift: tuple, skew: float = 0.0) -> list:
+        c = _rotated(square, deg, shift)
+        far = _rotated([(4, 4), (0, 4)], deg + skew, shift)  # the far facade fitted `skew` deg off
+        return [_floor_wall(c[0], c[1]), _floor_wall(c[1], c[2]), _floor_wall(far[0], far[1]), _floor_wall(c[3], c[0])]
+
+    def azimuths(segments) -> list:
+        groups = wall_groups(segments, up, 0.3)
+        records = wall_directions_record(segments, up, 3.0, groups, 1.0)
+        return sorted(r["azimuth_deg"] for r in records), len(set(groups.tolist()))
+
+    found, num_groups = azimuths(box(10.0, (0, 0)) + box(11.8, (10, 0)))
+    assert num_groups == 2 and found == pytest.approx([10.0, 11.8, 100.0, 101.8], abs=1e-6)
+    found, num_groups = azimuths(box(10.0, (0, 0), skew=1.8))
+    assert num_groups == 1 and found == pytest.approx([10.0, 100.9], abs=1e-6)  # the pair's mean
+    found, _ = azimuths(box(10.0, (0, 0)) + box(10.5, (10, 0)))
+    assert found == pytest.approx([10.25, 100.25], abs=1e-3)
+
+
 def test_fit_thresholds_follow_the_voxel():
     fit = FitConfig().for_voxel(0.03)
     assert (fit.distance, fit.cell, fit.gap, fit.merge_distance) == pytest.approx((0.09, 0.09, 0.9, 0.3))

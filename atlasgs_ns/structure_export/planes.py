@@ -70,8 +70,14 @@ class FitConfig:
     inlier band instead of staying on the slice the hypothesis cut (urban-small: 8 of 14 facade directions
     within 2 deg against 6 without)."""
     direction_merge_deg: float = 3.0
-    """Wall segments whose azimuths lie within this of a wall direction's count towards it (structure.json
-    'wall_directions'); the rest start directions of their own."""
+    """Wall segments of one wall group whose azimuths lie within this of a wall direction's count towards it
+    (structure.json 'wall_directions'); the rest start directions of their own."""
+    group_link: float = 0.3
+    """Wall segments whose floor lines come within this of each other belong to one wall group (a room's walls
+    meet at its corners; the buildings of a block stand apart, each at its own yaw)."""
+    group_merge_deg: float = 1.0
+    """Directions of different wall groups within this of each other are one direction (the buildings of a
+    street grid); further apart they stay two (urban-small: two pairs of buildings 1.8 deg apart)."""
     seed: int = 0
 
     def for_voxel(self, voxel: float) -> "FitConfig":
@@ -79,7 +85,8 @@ class FitConfig:
         its square (a city block's 2.8 cm voxels: 8.4 cm inlier band and cells, 0.84 m gaps, 1.6 m^2 walls)."""
         k = voxel / REFERENCE_VOXEL
         return replace(self, distance=self.distance * k, cell=self.cell * k, gap=self.gap * k,
-                       merge_distance=self.merge_distance * k, min_area=self.min_area * k * k)
+                       merge_distance=self.merge_distance * k, group_link=self.group_link * k,
+                       min_area=self.min_area * k * k)
 
 
 @dataclass

@@ -23,7 +23,9 @@ from atlasgs_ns.structure_export.planes import (CEILING, FLOOR, FitConfig, Fitte
                                                 pool_faces)
 
 FORMAT = "atlasgs-structure"
-VERSION = 2  # 2: num_faces -> num_cells (the fits run on pooled cells), wall_directions[].segments
+VERSION = 3  # 2: num_faces -> num_cells (the fits run on pooled cells), wall_directions[].segments;
+# 3: wall groups (wall_segments[].group, wall_directions[].groups and .segment_indices), directions merged
+# per group, direction_index the direction a segment belongs to
 CONVENTION = ("planes n.p + d = 0 (|n| = 1); floor d_f + up.p = 0 and ceiling d_c - up.p = 0, so the floor lies at "
               "height -d_f and the ceiling at d_c along up; plan coordinates (x, y) of a point p are "
               "((p - origin).x_axis, (p - origin).y_axis); azimuths are angles of horizontal wall normals from "
@@ -91,38 +93,98 @@ def _plane_record(plane: Optional[FittedPlane]) -> Optional[dict]:
             "rms_m": plane.rms, "num_cells": plane.num_cells}
 
 
-def wall_directions_record(segments: Sequence[WallSegment], gravity: np.ndarray,
-                           merge_deg: float = FitConfig.direction_merge_deg) -> List[dict]:
-    """Wall directions of the fitted wall segments, largest support first: each segment, largest first,
-    joins the nearest direction within merge_deg of its azimuth (whose azimuth becomes the area-weighted
-    circular mean of its members) or starts a new one. A room's parallel walls share a direction; the
-    buildings of a block, each at its own yaw, get their own. support: share of the segments' inlier area;
-    support_area_m2: that area."""
-    if not segments:
-        return []
+def _segment_distance_2d(a: Float[np.ndarray, "2 2"], b: Float[np.ndarray, "2 2"]) -> float:
+    """Smallest distance between two 2D line segments (0 where they cross)."""
+    def side(p, q, r):
+        return (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
+
+    if side(a[0], a[1], b[0]) * side(a[0], a[1], b[1]) < 0 and side(b[0], b[1], a[0]) * side(b[0], b[1], a[1]) < 0:
+        return 0.0
+
+    def to_segment(p, s):
+        d = s[1] - s[0]
+        t = np.clip((p - s[0]) @ d / max(float(d @ d), 1e-12), 0.0, 1.0)
+        return float(np.linalg.norm(p - (s[0] + t * d)))
+
+    return min(to_segment(a[0], b), to_segment(a[1], b), to_segment(b[0], a), to_segment(b[1], a))
+
+
+def wall_groups(segments: Sequence[WallSegment], gravity: np.ndarray, link: float) -> np.ndarray:
+    """int [S] group of each wall segment: the connected components of segments whose floor lines come within
+    `link` of each other. A room's walls meet at corners and form one group; each building of a block its own."""
     g = np.asarray(gravity, dtype=np.float64)
-    basis = horizontal_basis(g)
-    order = sorted(range(len(segments)), key=lambda i: -segments[i].inlier_area)
-    azimuths = horizontal_angles_deg(np.stack([s.normal for s in segments]), g)
-    groups: List[List[int]] = []
+    g = g / np.linalg.norm(g)
+    e1, e2 = horizontal_basis(g)
+    lines = [seg.endpoints(0.0, g) @ np.stack([e1, e2], 1) for seg in segments]
+    parent = list(range(len(segments)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i in range(len(segments)):
+        for j in range(i + 1, len(segments)):
+            if _segment_distance_2d(lines[i], lines[j]) <= link:
+                parent[root(i)] = root(j)
+    roots = [root(i) for i in range(len(segments))]
+    _, groups = np.unique(roots, return_inverse=True)
+    return groups.astype(np.int64)
+
+
+def _merge_azimuths(order: Sequence[int], azimuths: np.ndarray, areas: np.ndarray, merge_deg: float
+                    ) -> List[List[int]]:
+    """Greedy clusters of `order` (largest first): each joins the nearest cluster whose area-weighted circular
+    mean azimuth lies within merge_deg, or starts one."""
+    clusters: List[List[int]] = []
     means: List[float] = []
-    areas = np.array([s.inlier_area for s in segments])
     for i in order:
         gaps = np.abs(axial_difference_deg(azimuths[i], np.array(means)))
         k = int(np.argmin(gaps)) if len(gaps) else -1
         if k < 0 or gaps[k] > merge_deg:
-            groups.append([i])
+            clusters.append([i])
             means.append(float(azimuths[i]))
             continue
-        groups[k].append(i)
-        means[k] = axial_mean_deg(azimuths[groups[k]], areas[groups[k]])
+        clusters[k].append(i)
+        means[k] = axial_mean_deg(azimuths[clusters[k]], areas[clusters[k]])
+    return clusters
+
+
+def wall_directions_record(segments: Sequence[WallSegment], gravity: np.ndarray,
+                           merge_deg: float = FitConfig.direction_merge_deg, groups: Optional[np.ndarray] = None,
+                           group_merge_deg: float = FitConfig.group_merge_deg) -> List[dict]:
+    """Wall directions of the fitted wall segments, largest support first. Within each wall group (`groups`
+    [S], e.g. `wall_groups`; None: one group) each segment, largest first, joins the nearest direction within
+    merge_deg of its azimuth (whose azimuth becomes the area-weighted circular mean of its members) or starts a
+    new one: a room's parallel walls share a direction. The directions of different groups then join only
+    within group_merge_deg: buildings a degree or two apart keep their own. support: share of the segments'
+    inlier area; support_area_m2: that area; segment_indices: its members (indices into `segments`); groups:
+    the wall groups it spans."""
+    if not segments:
+        return []
+    g = np.asarray(gravity, dtype=np.float64)
+    basis = horizontal_basis(g)
+    groups = np.zeros(len(segments), dtype=np.int64) if groups is None else np.asarray(groups, dtype=np.int64)
+    azimuths = horizontal_angles_deg(np.stack([s.normal for s in segments]), g)
+    areas = np.array([s.inlier_area for s in segments])
+    by_area = sorted(range(len(segments)), key=lambda i: -areas[i])
+    per_group = [members for group in np.unique(groups)
+                 for members in _merge_azimuths([i for i in by_area if groups[i] == group], azimuths, areas, merge_deg)]
+    direction_areas = np.array([areas[m].sum() for m in per_group])
+    direction_azimuths = np.array([axial_mean_deg(azimuths[m], areas[m]) for m in per_group])
+    joined = _merge_azimuths(sorted(range(len(per_group)), key=lambda k: -direction_areas[k]), direction_azimuths,
+                             direction_areas, group_merge_deg)
     total = float(areas.sum())
-    normals = directions_from_angles_deg(np.array(means), basis)
     records = []
-    for members, azimuth, normal in zip(groups, means, normals):
+    for cluster in joined:
+        members = np.concatenate([per_group[k] for k in cluster])
+        azimuth = axial_mean_deg(azimuths[members], areas[members])
         area = float(areas[members].sum())
-        records.append({"azimuth_deg": azimuth, "normal": normal.tolist(), "support": area / total,
-                        "support_area_m2": area, "segments": len(members)})
+        records.append({"azimuth_deg": azimuth, "normal": directions_from_angles_deg(np.array([azimuth]), basis)[0].tolist(),
+                        "support": area / total, "support_area_m2": area, "segments": len(members),
+                        "segment_indices": sorted(int(i) for i in members),
+                        "groups": sorted({int(groups[i]) for i in members})})
     return sorted(records, key=lambda r: -r["support_area_m2"])
 
 
@@ -148,20 +210,18 @@ def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: F
     floor_height = None if planes.floor_offset is None else -float(planes.floor_offset)
     ceiling_height = None if planes.ceiling_offset is None else float(planes.ceiling_offset)
     base = floor_height if floor_height is not None else 0.0
-    directions = wall_directions_record(segments, g, config.direction_merge_deg)
+    groups = wall_groups(segments, g, config.group_link)
+    directions = wall_directions_record(segments, g, config.direction_merge_deg, groups, config.group_merge_deg)
     walls = []
-    for seg in segments:
+    direction_of = {k: d for d, record in enumerate(directions) for k in record["segment_indices"]}
+    for k, (seg, group) in enumerate(zip(segments, groups)):
         ends = seg.endpoints(base, g)
         azimuth = float(horizontal_angles_deg(seg.normal, g)[0])  # the plan frame's axes are horizontal_basis(g)
-        nearest = None
-        if directions:
-            diffs = np.abs(axial_difference_deg(azimuth, np.array([d["azimuth_deg"] for d in directions])))
-            nearest = int(np.argmin(diffs))
         walls.append({"normal": seg.normal.tolist(), "offset": seg.offset, "azimuth_deg": azimuth,
                       "tilt_deg": seg.tilt_deg, "endpoints": ends.tolist(), "endpoints_plan": to_plan(ends, frame).tolist(),
                       "length_m": seg.length, "height_range": list(seg.height_range),
                       "inlier_area_m2": seg.inlier_area, "rms_m": seg.rms, "num_cells": seg.num_cells,
-                      "direction_index": nearest})
+                      "group": int(group), "direction_index": direction_of[k]})
     labels, areas = faces.labels, faces.areas
     floor_faces = labels == FLOOR
     outline = floor_outline(to_plan(mesh.vertices[mesh.faces[floor_faces]].reshape(-1, 3), frame)) if floor_faces.any() \
@@ -187,7 +247,8 @@ def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: F
         "camera_path_plan": to_plan(centres, frame).tolist(),
         "class_area_m2": {name: float(areas[labels == c].sum()) for c, name in enumerate(class_names)},
         "fit": {"distance_m": config.distance, "cell_m": config.cell, "max_wall_tilt_deg": config.max_wall_tilt_deg,
-                "min_area_m2": config.min_area, "gap_m": config.gap, "direction_merge_deg": config.direction_merge_deg},
+                "min_area_m2": config.min_area, "gap_m": config.gap, "direction_merge_deg": config.direction_merge_deg,
+                "group_link_m": config.group_link, "group_merge_deg": config.group_merge_deg},
     }
 
 
