@@ -42,7 +42,7 @@ from atlasgs_ns.fusion.mesh import TriangleMesh
 from atlasgs_ns.fusion.mesh_io import MeshFileError, read_mesh
 from atlasgs_ns.structure_export.atomic import write_json
 from atlasgs_ns.structure_export.planes import face_probs
-from atlasgs_ns.structure_export.structure import StructureError, read_structure
+from atlasgs_ns.structure_export.structure import StructureError, point_segment_distance, read_structure
 
 WALL = 1  # class index of walls (data.contract.CLASS_NAMES)
 MATCH_ANGLE_DEG = 10.0
@@ -123,12 +123,6 @@ def match_directions(cost: np.ndarray) -> List[dict]:
             for i in range(cost.shape[0])]
 
 
-def _point_segment_distance_2d(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    ab = b - a
-    s = np.clip((p - a) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0)
-    return float(np.linalg.norm(p - (a + s * ab)))
-
-
 def match_walls(structure: dict, truth: StructureTruth) -> List[dict]:
     up = truth.gravity
     segments = structure["wall_segments"]
@@ -142,7 +136,7 @@ def match_walls(structure: dict, truth: StructureTruth) -> List[dict]:
                 continue
             ends = np.asarray(seg["endpoints"], dtype=np.float64)
             flat = [e - (e @ up) * up for e in (mid, ends[0], ends[1])]
-            dist = _point_segment_distance_2d(*flat)
+            dist = point_segment_distance(*flat)
             if dist < best_dist and dist <= MATCH_DISTANCE_M:
                 best, best_dist = k, dist
         row = {"true_index": i, "true_length_m": wall.length, "pred_index": best}

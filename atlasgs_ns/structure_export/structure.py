@@ -93,6 +93,13 @@ def _plane_record(plane: Optional[FittedPlane]) -> Optional[dict]:
             "rms_m": plane.rms, "num_cells": plane.num_cells}
 
 
+def point_segment_distance(p: Float[np.ndarray, "d"], a: Float[np.ndarray, "d"], b: Float[np.ndarray, "d"]) -> float:
+    """Distance from point p to the segment a-b (any dimension)."""
+    ab = b - a
+    t = np.clip((p - a) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(p - (a + t * ab)))
+
+
 def _segment_distance_2d(a: Float[np.ndarray, "2 2"], b: Float[np.ndarray, "2 2"]) -> float:
     """Smallest distance between two 2D line segments (0 where they cross)."""
     def side(p, q, r):
@@ -100,13 +107,8 @@ def _segment_distance_2d(a: Float[np.ndarray, "2 2"], b: Float[np.ndarray, "2 2"
 
     if side(a[0], a[1], b[0]) * side(a[0], a[1], b[1]) < 0 and side(b[0], b[1], a[0]) * side(b[0], b[1], a[1]) < 0:
         return 0.0
-
-    def to_segment(p, s):
-        d = s[1] - s[0]
-        t = np.clip((p - s[0]) @ d / max(float(d @ d), 1e-12), 0.0, 1.0)
-        return float(np.linalg.norm(p - (s[0] + t * d)))
-
-    return min(to_segment(a[0], b), to_segment(a[1], b), to_segment(b[0], a), to_segment(b[1], a))
+    return min(point_segment_distance(a[0], *b), point_segment_distance(a[1], *b),
+               point_segment_distance(b[0], *a), point_segment_distance(b[1], *a))
 
 
 def wall_groups(segments: Sequence[WallSegment], gravity: np.ndarray, link: float) -> np.ndarray:
@@ -114,8 +116,8 @@ def wall_groups(segments: Sequence[WallSegment], gravity: np.ndarray, link: floa
     `link` of each other. A room's walls meet at corners and form one group; each building of a block its own."""
     g = np.asarray(gravity, dtype=np.float64)
     g = g / np.linalg.norm(g)
-    e1, e2 = horizontal_basis(g)
-    lines = [seg.endpoints(0.0, g) @ np.stack([e1, e2], 1) for seg in segments]
+    frame = plan_frame(g, None)
+    lines = [to_plan(seg.endpoints(0.0, g), frame) for seg in segments]
     parent = list(range(len(segments)))
 
     def root(i: int) -> int:
