@@ -1,9 +1,10 @@
 """Where the floor and ceiling heights come from, against the truth (cm, along the true up vector, positive up):
 for each run, the learned plane indicators, the median of the floor / ceiling surfels (what the paper's L_3D puts
 the offsets on) and the probability-weighted median of the rendered floor / ceiling pixels of the training views
-(what `plane_offsets_from = render` puts them on); for the scene, the depth-prior seeds of the views aligned to
-their own SfM points and of those aligned to the other views' seeds, away from the walls. Needs a scene made by
-atlasgs-make-scene (gt/planes.json).
+(what `plane_offsets_from = render` puts them on), and that median per training view grouped by how the view's depth
+prior was aligned (to its own SfM points, 'sfm', or to the other views' seeds, 'seeds'); for the scene, the
+depth-prior seeds of the views of each alignment, away from the walls. Needs a scene made by atlasgs-make-scene
+(gt/planes.json).
 
     python benchmarks/plane_offsets.py --scene SCENE [--config RUN/config.yml ...] --out OUT.json
 """
@@ -21,6 +22,7 @@ from atlasgs_ns.file_modes import replace_atomically
 
 FLOOR, CEILING = 2, 3
 WALL_MARGIN_M = 0.4  # seeds this close to a true wall (in plan) are left out: corners mix the classes
+MIN_VIEW_PIXELS = 50  # a view with fewer pixels of the class gets no per-view median
 
 
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
@@ -29,8 +31,25 @@ def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
     return float(values[order][np.searchsorted(cumulative, 0.5 * cumulative[-1])])
 
 
-def run_heights(config: Path, truth: dict) -> dict:
-    """{floor, ceiling: {indicator, surfels, rendered}} errors in cm of one trained run (original frame)."""
+def prior_alignments(scene: Path) -> tuple:
+    """(views sorted by name, their depth-prior files, their alignments) as the dataparser aligns them."""
+    from atlasgs_ns.data import contract
+    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.prior_seeds import depth_prior_seed_points
+
+    kind = json.loads((scene / "scene.json").read_text())["depth_prior"]
+    model = read_colmap_model(scene / "sparse" / "0")
+    views = sorted(model.views, key=lambda v: v.name)
+    files = contract.list_map_files(scene / "depth_priors")
+    priors = [files[Path(v.name).stem] for v in views]
+    _, _, alignments = depth_prior_seed_points(model, views, priors, None, kind, 8)
+    return views, priors, alignments
+
+
+def run_heights(config: Path, truth: dict, references: dict) -> dict:
+    """{floor, ceiling: {indicator, surfels, rendered, rendered_by_view}} errors in cm of one trained run (original
+    frame); rendered_by_view: {alignment reference: [median error of each view]}, `references` {image stem:
+    reference}."""
     from nerfstudio.utils.eval_utils import eval_setup
 
     from atlasgs_ns.atlanta.frames import planes_to_original
@@ -53,6 +72,8 @@ def run_heights(config: Path, truth: dict) -> dict:
         return (p @ transform[:3, :3]) @ up
 
     samples = {c: {"surfels": ([], []), "rendered": ([], [])} for c in (FLOOR, CEILING)}
+    by_view: dict = {FLOOR: {}, CEILING: {}}
+    names = outputs.image_filenames
     with torch.no_grad():
         surfels = decode_surfels(model.anchor_params, model.decoders, model.anchor_params["anchors"].mean(0))
         probs = torch.softmax(surfels.semantic_logits, -1)
@@ -73,6 +94,9 @@ def run_heights(config: Path, truth: dict) -> dict:
                 keep = ok & (label == c)
                 samples[c]["rendered"][0].append(h[keep])
                 samples[c]["rendered"][1].append(p[:, c].numpy()[keep])
+                if true_height[c] is not None and keep.sum() >= MIN_VIEW_PIXELS:
+                    reference = str(references.get(Path(names[i]).stem))
+                    by_view[c].setdefault(reference, []).append(100 * (float(np.median(h[keep])) - true_height[c]))
     result = {}
     for c, name in ((FLOOR, "floor"), (CEILING, "ceiling")):
         if true_height[c] is None:
@@ -81,22 +105,19 @@ def run_heights(config: Path, truth: dict) -> dict:
         for source, (values, weights) in samples[c].items():
             values, weights = np.concatenate(values), np.concatenate(weights)
             row[source] = 100 * (weighted_median(values, weights) - true_height[c]) if len(values) else None
+        row["rendered_by_view"] = by_view[c]
         result[name] = row
     return result
 
 
-def seed_heights(scene: Path, truth: dict) -> dict:
-    """{reference: {views, floor, ceiling}}: median height error (cm) of each alignment reference's seeds."""
+def seed_heights(scene: Path, truth: dict, aligned: tuple) -> dict:
+    """{reference: {views, floor, ceiling}}: median height error (cm) of each alignment reference's seeds;
+    `aligned`: prior_alignments(scene)."""
     from atlasgs_ns.data import contract
-    from atlasgs_ns.data.colmap_model import read_colmap_model
-    from atlasgs_ns.data.prior_seeds import depth_prior_seed_points, view_seeds
+    from atlasgs_ns.data.prior_seeds import view_seeds
 
     kind = json.loads((scene / "scene.json").read_text())["depth_prior"]
-    model = read_colmap_model(scene / "sparse" / "0")
-    views = sorted(model.views, key=lambda v: v.name)
-    files = contract.list_map_files(scene / "depth_priors")
-    priors = [files[Path(v.name).stem] for v in views]
-    _, _, alignments = depth_prior_seed_points(model, views, priors, None, kind, 8)
+    views, priors, alignments = aligned
     up = np.asarray(truth["gravity"], dtype=np.float64)
     walls = [np.asarray(s["endpoints"], dtype=np.float64) for s in truth.get("wall_segments", [])]
     groups: dict = {}
@@ -131,8 +152,10 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     truth = json.loads((args.scene / "gt" / "planes.json").read_text())
-    report = {"scene": str(args.scene), "seeds": seed_heights(args.scene, truth),
-              "runs": {str(c): run_heights(c, truth) for c in args.config}}
+    aligned = prior_alignments(args.scene)
+    references = {Path(v.name).stem: (a.reference if a is not None else None) for v, a in zip(aligned[0], aligned[2])}
+    report = {"scene": str(args.scene), "seeds": seed_heights(args.scene, truth, aligned),
+              "runs": {str(c): run_heights(c, truth, references) for c in args.config}}
     replace_atomically(args.out, json.dumps(report, indent=2).encode())
     print("seeds (median height error, cm):")
     for reference, row in report["seeds"].items():
@@ -143,6 +166,9 @@ def main() -> None:
         for name, row in rows.items():
             cells = " / ".join("n/a" if row[k] is None else f"{row[k]:+.2f}" for k in ("indicator", "surfels", "rendered"))
             print(f"  {name:8s} {cells}   {config}")
+            for reference, errors in row["rendered_by_view"].items():
+                print(f"    per view, aligned to {reference}: {len(errors)} views, "
+                      + ", ".join(f"{e:+.1f}" for e in sorted(errors)) + f"; mean {np.mean(errors):+.2f}")
 
 
 if __name__ == "__main__":
