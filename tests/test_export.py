@@ -286,7 +286,9 @@ def test_export_through_the_real_executable_writes_a_metric_mesh(tiny_run):
         assert Path(name).is_file()
     if (out / "structure.json").exists():
         assert read_structure(out / "structure.json")["gravity"][2] > 0.99  # the tiny room is upright
-    # the automatic scene box (rendered depth + 0.5 m) holds every vertex and is about the room's size
+    # the automatic scene box (rendered depth + max(0.5, 10 % of its side): 0.5 for a 4 m room) holds every
+    # vertex and is about the room's size
+    assert info["scene_box_margin"] == pytest.approx(0.5)
     lo, hi = np.array(info["crop_box"][0]), np.array(info["crop_box"][1])
     assert np.all(v >= lo - 1e-6) and np.all(v <= hi + 1e-6)
     assert np.all(hi - lo > 1.0) and np.all(hi - lo < 2.0 * (np.array(ROOM_MAX) - np.array(ROOM_MIN)) + 1.0), (lo, hi)
@@ -308,6 +310,7 @@ def test_export_defaults_follow_the_scene_and_are_recorded(tiny_run, tmp_path, c
     assert info["voxel_size"] == pytest.approx(0.01)
     assert 2.0 < info["depth_trunc"] < 8.0  # the tiny room's rendered depth, not the old 8 m constant
     assert info["settings_source"]["voxel_size"].startswith("scene side")
+    assert info["settings_source"]["scene_box_margin"].startswith("10% of the rendered depth box")
     assert info["background_excluded"]["percent"] < 5.0  # a closed room: almost nothing outside its SfM box
     printed = capsys.readouterr().out
     assert "voxel_size: 0.01" in printed and "depth_trunc:" in printed and "Background:" in printed

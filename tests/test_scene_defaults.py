@@ -6,6 +6,7 @@ import pytest
 from atlasgs_ns.export.mesh_export import ExportSettingsError, check_positive, resolve_fusion_settings
 from atlasgs_ns.export.scene_defaults import (
     SceneBox,
+    default_crop_margin,
     default_depth_trunc,
     default_voxel_size,
     exclude_outside_box,
@@ -88,6 +89,14 @@ def test_scene_box_margin_follows_the_scene_size():
     big = sfm_scene_box(np.array([[-24, -24, 0], [24, 24, 11]] * 200, dtype=float), np.array([[0, 0, 30.0]]))
     assert np.allclose(big.lo, [-26.4, -26.4, -2.4]) and np.allclose(big.hi, [26.4, 26.4, 32.4])  # 5 % of 48 m
     assert big.contains(np.array([[0, 0, 31.0], [0, 0, 33.0]])).tolist() == [True, False]
+
+
+def test_crop_margin_follows_the_scene_size():
+    assert default_crop_margin(4.0) == pytest.approx(0.5)  # a room keeps the floor of 0.5
+    assert default_crop_margin(6.5) == pytest.approx(0.65)
+    assert default_crop_margin(30.4) == pytest.approx(3.04)  # a city block: the outer buildings' far ends stay in
+    with pytest.raises(ValueError, match="non-negative"):
+        default_crop_margin(-1.0)
 
 
 def test_bad_inputs_are_named():

@@ -14,9 +14,10 @@ from scipy.spatial import cKDTree
 
 from atlasgs_ns.data.contract import CLASS_NAMES
 from atlasgs_ns.export.run_config import RunConfigError, read_run_config
-from atlasgs_ns.export.scene_defaults import (CELLS_ACROSS, DEPTH_MARGIN, DEPTH_PERCENTILE, MIN_VOXEL_M,
-                                              default_depth_trunc, default_voxel_size, exclude_outside_box,
-                                              exclude_unsupported, pixel_footprint, sfm_scene_box, support_radius)
+from atlasgs_ns.export.scene_defaults import (CELLS_ACROSS, CROP_MARGIN_FRACTION, DEPTH_MARGIN, DEPTH_PERCENTILE,
+                                              MIN_BOX_MARGIN, MIN_VOXEL_M, default_crop_margin, default_depth_trunc,
+                                              default_voxel_size, exclude_outside_box, exclude_unsupported,
+                                              pixel_footprint, sfm_scene_box, support_radius)
 from atlasgs_ns.file_modes import replace_atomically
 from atlasgs_ns.fusion.frames import DepthFrame
 from atlasgs_ns.fusion.fuse import fuse_tsdf
@@ -69,10 +70,11 @@ class ExportAtlasGSMesh:
     """Pixels with less accumulated opacity are not fused."""
     crop_box: Optional[Tuple[float, float, float, float, float, float]] = None
     """xmin ymin zmin xmax ymax zmax in scene units; faces outside are removed. Default: the scene box below."""
-    scene_box_margin: float = 0.5
+    scene_box_margin: Optional[float] = None
     """Without --crop-box, fuse only inside the box of the rendered depth points (0.5-99.5th percentile per
     axis) grown by this many scene units per side: a few floaters far outside the scene would otherwise add
-    blocks and stray faces far from it. Negative: no automatic box."""
+    blocks and stray faces far from it. Default: 10 % of that box's largest side, at least 0.5 (a room about
+    0.6, a city block about 3). Negative: no automatic box."""
     min_cluster_triangles: int = 0
     """Remove connected components with fewer triangles (0 keeps everything)."""
     backend: Literal["auto", "open3d", "torch"] = "auto"
@@ -159,11 +161,16 @@ class ExportAtlasGSMesh:
             CONSOLE.print(f"{name}: {value:.4g} ({source})")
         depth_trunc, voxel_size = settings["depth_trunc"][0], settings["voxel_size"][0]
         crop = None if self.crop_box is None else (tuple(self.crop_box[:3]), tuple(self.crop_box[3:]))
-        if crop is None and self.scene_box_margin >= 0:
-            box = robust_depth_box(frames, depth_trunc, self.scene_box_margin)
+        if crop is None and (self.scene_box_margin is None or self.scene_box_margin >= 0):
+            box = robust_depth_box(frames, depth_trunc, 0.0)
             if box is not None:
-                crop = (tuple(float(v) for v in box[0]), tuple(float(v) for v in box[1]))
-                CONSOLE.print(f"Scene box of the rendered depth (+{self.scene_box_margin} per side): "
+                side = float(np.max(box[1] - box[0]))
+                margin, source = ((self.scene_box_margin, "--scene-box-margin") if self.scene_box_margin is not None
+                                  else (default_crop_margin(side), f"{CROP_MARGIN_FRACTION:.0%} of the rendered depth "
+                                        f"box's side {side:.3g}, at least {MIN_BOX_MARGIN}"))
+                settings["scene_box_margin"] = (margin, source)
+                crop = (tuple(float(v) - margin for v in box[0]), tuple(float(v) + margin for v in box[1]))
+                CONSOLE.print(f"Scene box of the rendered depth (+{margin:.3g} per side, {source}): "
                               f"{[round(v, 3) for v in crop[0]]} .. {[round(v, 3) for v in crop[1]]}")
         CONSOLE.print(f"Fusing {len(frames)} views (voxel {voxel_size:.4g}, backend {self.backend})")
         mesh = fuse_tsdf(frames, voxel_size=voxel_size, sdf_trunc=self.sdf_trunc, depth_trunc=depth_trunc,
@@ -185,6 +192,7 @@ class ExportAtlasGSMesh:
                 "sky_excluded": sky, "scene_kind": kind,
                 "depth_output": self.depth_output,
                 "crop_box": None if crop is None else [list(crop[0]), list(crop[1])],
+                "scene_box_margin": settings.get("scene_box_margin", (None,))[0],
                 "config": str(self.load_config), "frame": "original COLMAP (sparse/0) world frame"}
         replace_atomically(self.output_dir / "export.json", json.dumps(info, indent=2).encode("utf-8"))
         CONSOLE.print(f"[bold green]Wrote {mesh_path} ({mesh.num_faces} faces)")

@@ -7,6 +7,10 @@ From the rendered training views (metric DepthFrames) and the scene's SfM points
 - sky exclusion (urban scenes): pixels whose rendered point is farther than one support cell (largest box
   side / 64, 0.64 m on urban-small) from every SfM point and aligned depth-prior point are not fused. The
   model paints the sky with surfels 10-20 m away, inside the box; neither SfM nor the priors put surface there;
+- crop box: the rendered depth points (0.5-99.5th percentile per axis), grown by max(0.5, 10 % of its
+  largest side) per side. The percentiles trim the far ends of the outermost buildings of a city block,
+  which few pixels see (on urban-small a fixed 0.5 m cut 117 of its 1191 m^2 of facade); the margin gives
+  them back at any scale while floaters far outside still stay out;
 - depth truncation: the 99.9th percentile of the remaining rendered depth, plus 10 %;
 - voxel size: the finer of (largest side of the scene box / 1024) and (half the pixel footprint at the
   median rendered depth), never below 1 cm: a room stays at 1 cm, a city block gets a few cm.
@@ -31,6 +35,7 @@ DEPTH_MARGIN = 1.1
 BOX_PERCENTILE = 0.5
 BOX_MARGIN_FRACTION = 0.05
 MIN_BOX_MARGIN = 0.5
+CROP_MARGIN_FRACTION = 0.10
 SUPPORT_CELLS_ACROSS = 64
 SUPPORT_RADIUS_CELLS = 1.0
 
@@ -65,6 +70,14 @@ def sfm_scene_box(points: Float[np.ndarray, "N 3"], camera_centres: Float[np.nda
     if margin is None:
         margin = max(MIN_BOX_MARGIN, BOX_MARGIN_FRACTION * float(np.max(hi - lo)))
     return SceneBox(lo - margin, hi + margin)
+
+
+def default_crop_margin(box_side: float) -> float:
+    """max(MIN_BOX_MARGIN, CROP_MARGIN_FRACTION x box_side): the crop box's growth per side, for a box of the
+    rendered depth whose largest side is `box_side`."""
+    if not box_side >= 0:
+        raise ValueError(f"the scene box side must be non-negative, got {box_side}")
+    return float(max(MIN_BOX_MARGIN, CROP_MARGIN_FRACTION * box_side))
 
 
 def exclude_points(frame: DepthFrame, reject: Callable[[np.ndarray], np.ndarray]) -> tuple[DepthFrame, int]:
