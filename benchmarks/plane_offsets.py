@@ -3,8 +3,10 @@ for each run, the learned plane indicators, the median of the floor / ceiling su
 the offsets on) and the probability-weighted median of the rendered floor / ceiling pixels of the training views
 (what `plane_offsets_from = render` puts them on), and that median per training view grouped by how the view's depth
 prior was aligned (to its own SfM points, 'sfm', or to the other views' seeds, 'seeds'); for the scene, the
-depth-prior seeds of the views of each alignment, away from the walls. Needs a scene made by atlasgs-make-scene
-(gt/planes.json).
+depth-prior seeds of the views of each alignment, away from the walls, and the priors' optimum: the height of a
+flat floor / ceiling that minimises the depth term itself (every view's prior through its fixed alignment, on
+the true floor / ceiling pixels, weighted as the term weighs them), i.e. where the depth priors alone put the
+plane. Needs a scene made by atlasgs-make-scene (gt/planes.json, gt/depth, gt/semantics).
 
     python benchmarks/plane_offsets.py --scene SCENE [--config RUN/config.yml ...] --out OUT.json
 """
@@ -145,6 +147,45 @@ def seed_heights(scene: Path, truth: dict, aligned: tuple) -> dict:
     return result
 
 
+def prior_optimum(scene: Path, truth: dict, aligned: tuple) -> dict:
+    """{floor, ceiling: cm}: the least-squares height of a flat plane under the depth term (relative residual
+    of each view's fixed-aligned prior, per-view mean over its valid pixels), linearised at the true plane: a
+    true-plane pixel of true depth z seen from camera height h_cam wants the height h + (z_prior - z)(h - h_cam)/z,
+    with weight (z / (h - h_cam))^2 / (valid pixels x mean depth^2) of the view."""
+    import cv2
+
+    from atlasgs_ns.data import contract
+
+    views, priors, alignments = aligned
+    up = np.asarray(truth["gravity"], dtype=np.float64)
+    sums = {}
+    for view, path, alignment in zip(views, priors, alignments):
+        if alignment is None:
+            continue
+        stem = Path(view.name).stem
+        prior, valid = contract.read_depth_prior(path, (view.height, view.width))
+        z = np.load(scene / "gt" / "depth" / f"{stem}.npy")
+        label = cv2.imread(str(scene / "gt" / "semantics" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        rotation, translation = view.world_to_camera[:3, :3], view.world_to_camera[:3, 3]
+        camera_height = float((-rotation.T @ translation) @ up)
+        usable = valid & (z > 0)
+        aligned_prior = alignment.scale * prior + alignment.shift
+        if json.loads((scene / "scene.json").read_text())["depth_prior"] == "disparity":
+            aligned_prior = 1.0 / np.where(aligned_prior > 0, aligned_prior, np.nan)
+        view_weight = 1.0 / (usable.sum() * float(np.mean(z[usable])) ** 2)
+        for name, cls, height in (("floor", FLOOR, -float(truth["floor_offset"])), ("ceiling", CEILING, truth.get("ceiling_offset"))):
+            pixels = usable & (label == cls) & np.isfinite(aligned_prior)
+            if height is None or not pixels.any():
+                continue
+            lever = height - camera_height
+            wanted = (aligned_prior[pixels] - z[pixels]) * lever / z[pixels]
+            weight = view_weight * (z[pixels] / lever) ** 2
+            total = sums.setdefault(name, [0.0, 0.0])
+            total[0] += float((weight * wanted).sum())
+            total[1] += float(weight.sum())
+    return {name: 100 * num / den for name, (num, den) in sums.items() if den > 0}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", type=Path, required=True)
@@ -155,12 +196,15 @@ def main() -> None:
     aligned = prior_alignments(args.scene)
     references = {Path(v.name).stem: (a.reference if a is not None else None) for v, a in zip(aligned[0], aligned[2])}
     report = {"scene": str(args.scene), "seeds": seed_heights(args.scene, truth, aligned),
+              "prior_optimum": prior_optimum(args.scene, truth, aligned),
               "runs": {str(c): run_heights(c, truth, references) for c in args.config}}
     replace_atomically(args.out, json.dumps(report, indent=2).encode())
     print("seeds (median height error, cm):")
     for reference, row in report["seeds"].items():
         print(f"  aligned to {reference:6s} {row['views']:3d} views: " + ", ".join(
             f"{k} {v:+.2f}" for k, v in row.items() if k != "views" and v is not None))
+    print("priors' optimum (height error of the plane the depth term alone fits, cm): " + ", ".join(
+        f"{k} {v:+.2f}" for k, v in report["prior_optimum"].items()))
     print("runs (height error, cm): indicator / surfels' median / rendered median")
     for config, rows in report["runs"].items():
         for name, row in rows.items():
