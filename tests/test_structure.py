@@ -12,7 +12,7 @@ import pytest
 
 from atlasgs_ns.atlanta.frames import PlaneEstimate
 from atlasgs_ns.data import contract
-from atlasgs_ns.data.synth.layout import make_room
+from atlasgs_ns.data.synth.layout import make_room, make_urban_block
 from atlasgs_ns.data.synth.world import WorldTransform
 from atlasgs_ns.eval.depth_render import PinholeCamera, render_depth
 from atlasgs_ns.fusion import DepthFrame, TriangleMesh, concatenate_meshes, fuse_tsdf, read_mesh, write_mesh
@@ -401,6 +401,39 @@ def test_generator_wall_segments_match_the_walls_of_its_mesh(tmp_path):
         assert abs(twin.length - wall.length) < 1e-4 and np.linalg.norm(twin.midpoint - wall.midpoint) < 1e-4
 
 
+def test_generator_facades_are_the_wall_faces_of_its_city_block(tmp_path):
+    """Urban gt: one wall segment per facade of every building, tagged with its building, its normal out into the
+    street, and together they hold exactly the block's wall faces."""
+    from atlasgs_ns.data.synth.writer import planes_record, write_gt_mesh
+    from atlasgs_ns.eval.structure_truth import read_structure_truth
+    from atlasgs_ns.structure_export.structure import point_segment_distance
+
+    world = WorldTransform.random(np.random.default_rng(3))
+    geo = make_urban_block(np.random.default_rng(4), max_edge=0.5)
+    (tmp_path / "gt").mkdir()
+    write_gt_mesh(tmp_path / "gt", geo, world)
+    record = planes_record(geo, world)
+    (tmp_path / "gt" / "planes.json").write_text(json.dumps(record))
+    truth = read_structure_truth(tmp_path)
+    assert geo.building_count == 6 and {w.group for w in truth.walls} == set(range(6))
+    assert len(truth.walls) == sum(len(f) for f in geo.obstacles[:6])
+    up = truth.gravity
+    for b in range(6):  # out of the building: its own footprint lies behind every facade
+        walls = [w for w in truth.walls if w.group == b]
+        centre = np.mean([w.midpoint for w in walls], axis=0)
+        assert all(w.normal @ centre + w.offset < -0.5 for w in walls)
+    mesh, labels = read_mesh(tmp_path / "gt" / "mesh.ply"), np.load(tmp_path / "gt" / "face_labels.npy")
+    centroids = mesh.vertices[mesh.faces[labels == 1]].mean(1)
+    flat = lambda p: p - (p @ up) * up  # noqa: E731
+    on_a_facade = [min(abs(w.normal @ c + w.offset) + point_segment_distance(flat(c), *map(flat, w.endpoints))
+                       for w in truth.walls) for c in centroids]
+    assert max(on_a_facade) < 1e-6
+    facade_area = sum(w.length * r["height"] for w, r in zip(truth.walls, record["wall_segments"]))
+    assert facade_area == pytest.approx(mesh.face_areas()[labels == 1].sum(), rel=1e-6)
+    true_dirs = {round(math.degrees(math.atan2(*w.normal[:2][::-1])) % 180, 2) for w in truth.walls}
+    assert len(true_dirs) == len(record["wall_normals"])  # one true direction per facade direction
+
+
 # ---------------------------------------------------------------------------------------- evaluation
 
 def _box_scene(make_tiny_scene) -> Path:
@@ -531,6 +564,58 @@ def test_eval_structure_counts_the_directions_the_cameras_see(make_tiny_scene, t
     summary = m["wall_direction_error_deg"]
     assert (summary["true"], summary["exported"], summary["seen"], summary["seen_matched"]) == (3, 2, 2, 2)
     assert summary["seen_max"] < 1e-6
+
+
+def _box_facades(centre, size, yaw_deg, building):
+    """The four facades (outward normals) of a box building, as WallTruth, and their segment dicts."""
+    from atlasgs_ns.eval.structure_truth import WallTruth
+
+    c, s_ = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+    axes = [np.array([c, s_, 0.0]), np.array([-s_, c, 0.0])]
+    walls = []
+    for k, half in ((0, size[0] / 2), (1, size[1] / 2)):
+        for sign in (1.0, -1.0):
+            n = sign * axes[k]
+            mid = np.asarray(centre, dtype=np.float64) + half * n
+            along = axes[1 - k] * (size[1 - k] / 2)
+            walls.append(WallTruth(n, -float(n @ mid), np.stack([mid - along, mid + along]), building))
+    return walls
+
+
+def test_facade_directions_are_scored_per_building():
+    """Two buildings 1.5 deg apart; the second's side facades are not reconstructed, and the first has a spurious
+    92 deg wall. Over the whole block that spurious direction pairs with the second building's 91.5 deg sides
+    (all four recovered); per building the sides count as missed."""
+    from atlasgs_ns.eval.eval_structure import (direction_errors_deg, facade_directions, facade_summary, match_walls,
+                                                recovered_directions)
+    from atlasgs_ns.eval.structure_truth import StructureTruth
+
+    a, b = _box_facades((0, 0, 0), (6, 4), 0.0, 0), _box_facades((12, 0, 0), (6, 4), 1.5, 1)
+    up = np.array([0, 0, 1.0])
+    truth = StructureTruth(up, 0.0, None, np.stack([a[0].normal, a[2].normal, b[0].normal, b[2].normal]), a + b, "test")
+    azimuths = [0.0, 90.0, 1.5, 92.0]  # exported directions: the normals' azimuths
+    directions = [{"normal": [math.cos(math.radians(z)), math.sin(math.radians(z)), 0.0]} for z in azimuths]
+
+    def segment(wall, direction_index):
+        return {"normal": wall.normal.tolist(), "offset": wall.offset, "endpoints": wall.endpoints.tolist(),
+                "length_m": wall.length, "direction_index": direction_index}
+
+    segments = [segment(w, 0 if i < 2 else 1) for i, w in enumerate(a)] + [segment(w, 2) for w in b[:2]]
+    structure = {"wall_segments": segments, "wall_directions": directions}
+    pred = np.array([d["normal"] for d in directions])
+    assert all(e is not None for e in recovered_directions(direction_errors_deg(pred, truth.wall_normals, up)))
+    walls = match_walls(structure, truth)
+    assert [w["pred_index"] is not None for w in walls] == [True] * 6 + [False] * 2
+    units = facade_directions(truth, walls, np.array([5.0] * 6 + [0.5, 0.0]))
+    assert [(u["building"], u["walls"]) for u in units] == [(0, [0, 1]), (0, [2, 3]), (1, [4, 5]), (1, [6, 7])]
+    assert units[2]["error_deg"] == pytest.approx(0.0, abs=1e-6) and units[3]["error_deg"] is None
+    assert units[0]["seen_area_m2"] == 10.0 and units[3]["seen_area_m2"] == 0.5
+    summary = facade_summary(units)
+    assert (summary["true"], summary["recovered"], summary["seen"], summary["seen_recovered"]) == (4, 3, 3, 3)
+    # the second building's segments put into the first building's 0 deg direction: 1.5 deg off, still within 2
+    segments[4]["direction_index"] = segments[5]["direction_index"] = 0
+    units = facade_directions(truth, match_walls(structure, truth), None)
+    assert units[2]["error_deg"] == pytest.approx(1.5, abs=1e-6) and "seen_area_m2" not in units[2]
 
 
 def test_eval_structure_bad_inputs_are_one_clear_line(make_tiny_scene, tmp_path, capsys):

@@ -13,7 +13,13 @@ Metrics (all in the frame and units of sparse/0):
   less than SEEN_AREA_M2 seen cannot be recovered from the photos, and the summary counts it apart.
 - wall segments: each true wall is matched to the exported segment with a normal within 10 deg whose
   line passes nearest its midpoint (within 0.5 m); offset error = signed distance of the true midpoint
-  from the exported plane (positive: the exported wall lies inside the room), and the angle.
+  from the exported plane (positive: the exported wall lies on the side its normal points to, inside the
+  room or out in the street), the angle, and the direction error: the angle between the true wall and the
+  exported wall direction its segment belongs to (structure.json's direction_index).
+- facade directions (truth whose walls name a building, e.g. the generator's city blocks): the directions
+  scored per building, so that a facade is never paired with another building's direction. Each true
+  direction of a building (its facades within SEEN_DIRECTION_DEG) takes the smallest direction error of
+  its facades; recovered within DIRECTION_TOLERANCE_DEG; seen: the cameras see SEEN_AREA_M2 of its facades.
 - labels: per-class accuracy (recall) of the mesh labels, (a) in 3D: each exported face's label against
   the label of the nearest true face (faces within 5 cm of the truth, weighted by area); (b) in the
   views: the exported mesh ray-cast into every sparse/0 camera against gt/semantics/, beside the input
@@ -125,7 +131,7 @@ def match_directions(cost: np.ndarray) -> List[dict]:
 
 def match_walls(structure: dict, truth: StructureTruth) -> List[dict]:
     up = truth.gravity
-    segments = structure["wall_segments"]
+    segments, directions = structure["wall_segments"], structure.get("wall_directions", [])
     out = []
     for i, wall in enumerate(truth.walls):
         best, best_dist = None, math.inf
@@ -147,8 +153,52 @@ def match_walls(structure: dict, truth: StructureTruth) -> List[dict]:
                 n, d = -n, -d
             row.update({"offset_error_m": float(-(n @ mid + d)),  # > 0: exported wall inside the room
                         "angle_error_deg": angle_deg(n, wall.normal), "pred_length_m": float(seg["length_m"])})
+            index = seg.get("direction_index")
+            if index is not None and 0 <= int(index) < len(directions):
+                direction = np.asarray(directions[int(index)]["normal"], dtype=np.float64)
+                row["direction_error_deg"] = angle_deg(_horizontal(direction, up), _horizontal(wall.normal, up),
+                                                       sign_free=True)
         out.append(row)
     return out
+
+
+def facade_directions(truth: StructureTruth, walls: List[dict], seen_per_wall: Optional[np.ndarray]) -> List[dict]:
+    """Per building and true direction (walls [W] rows of match_walls, truth.walls with their group): its facades,
+    the smallest direction error among them (None: none matched) and, with `seen_per_wall` [W], their seen area.
+    Empty when no true wall names a building."""
+    up = truth.gravity
+    units: List[dict] = []
+    for i, wall in enumerate(truth.walls):
+        if wall.group is None:
+            continue
+        flat = _horizontal(wall.normal, up)
+        unit = next((u for u in units if u["building"] == wall.group
+                     and angle_deg(u["_flat"], flat, sign_free=True) <= SEEN_DIRECTION_DEG), None)
+        if unit is None:
+            unit = {"building": wall.group, "_flat": flat, "walls": []}
+            units.append(unit)
+        unit["walls"].append(i)
+    out = []
+    for unit in units:
+        errors = [walls[i]["direction_error_deg"] for i in unit["walls"] if "direction_error_deg" in walls[i]]
+        row = {"building": unit["building"], "walls": unit["walls"], "error_deg": min(errors) if errors else None}
+        if seen_per_wall is not None:
+            row["seen_area_m2"] = float(sum(seen_per_wall[i] for i in unit["walls"]))
+        out.append(row)
+    return out
+
+
+def facade_summary(units: List[dict]) -> dict:
+    """How many of the per-building directions are recovered (within DIRECTION_TOLERANCE_DEG), over all and over
+    the seen ones (seen area >= SEEN_AREA_M2), and the largest error of the matched seen ones."""
+    def ok(u):
+        return u["error_deg"] is not None and u["error_deg"] <= DIRECTION_TOLERANCE_DEG
+
+    seen = [u for u in units if u.get("seen_area_m2", math.inf) >= SEEN_AREA_M2]
+    errors = [u["error_deg"] for u in seen if u["error_deg"] is not None]
+    return {"true": len(units), "recovered": sum(ok(u) for u in units), "seen": len(seen),
+            "seen_recovered": sum(ok(u) for u in seen), "seen_max": max(errors) if errors else None,
+            "buildings": len({u["building"] for u in units}), "tolerance_deg": DIRECTION_TOLERANCE_DEG}
 
 
 def _mean_camera_centre(scene: Path) -> np.ndarray:
@@ -192,9 +242,8 @@ def _sparse_rays(view, hw: tuple) -> np.ndarray:
     return np.concatenate([np.broadcast_to(-R.T @ t, dirs.shape), dirs], -1).astype(np.float32).reshape(-1, 6)
 
 
-def seen_wall_area(scene: Path, truth: StructureTruth, gt: TriangleMesh, gt_labels: np.ndarray) -> np.ndarray:
-    """float [K] area (m^2) of the true wall faces (gt [F faces], gt_labels [F]) of each true direction that some
-    sparse/0 camera sees (the true mesh ray-cast at the cameras' own resolution)."""
+def seen_faces(scene: Path, gt: TriangleMesh) -> np.ndarray:
+    """bool [F]: the faces of the true mesh that some sparse/0 camera sees (ray-cast at the cameras' resolution)."""
     import open3d as o3d
 
     from atlasgs_ns.data.colmap_model import read_colmap_model
@@ -205,6 +254,36 @@ def seen_wall_area(scene: Path, truth: StructureTruth, gt: TriangleMesh, gt_labe
     for view in read_colmap_model(find_sparse_dir(scene)).views:
         ids = raycast.cast_rays(o3d.core.Tensor(_sparse_rays(view, (view.height, view.width))))["primitive_ids"].numpy()
         seen[ids[ids != o3d.t.geometry.RaycastingScene.INVALID_ID].astype(np.int64)] = True
+    return seen
+
+
+def seen_area_per_wall(truth: StructureTruth, gt: TriangleMesh, gt_labels: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """float [W]: seen area (m^2) of each true wall: the seen wall faces on its plane (within SEEN_DIRECTION_DEG and
+    MATCH_DISTANCE_M / 10) whose foot lies on its floor segment."""
+    up = truth.gravity
+    walls = seen & (gt_labels == WALL)
+    centroids = gt.vertices[gt.faces[walls]].mean(1)
+    normals, areas = gt.face_normals()[walls], gt.face_areas()[walls]
+    near = MATCH_DISTANCE_M / 10
+    flat = centroids - np.outer(centroids @ up, up)
+    out = np.zeros(len(truth.walls))
+    for i, wall in enumerate(truth.walls):
+        ends = [e - (e @ up) * up for e in wall.endpoints]
+        along = ends[1] - ends[0]
+        t = np.clip((flat - ends[0]) @ along / max(float(along @ along), 1e-12), 0.0, 1.0)
+        foot = np.linalg.norm(flat - (ends[0] + t[:, None] * along), axis=1)
+        member = ((np.abs(normals @ wall.normal) >= np.cos(np.radians(SEEN_DIRECTION_DEG)))
+                  & (np.abs(centroids @ wall.normal + wall.offset) <= near) & (foot <= near))
+        out[i] = float(areas[member].sum())
+    return out
+
+
+def seen_wall_area(scene: Path, truth: StructureTruth, gt: TriangleMesh, gt_labels: np.ndarray,
+                   seen: Optional[np.ndarray] = None) -> np.ndarray:
+    """float [K] area (m^2) of the true wall faces (gt [F faces], gt_labels [F]) of each true direction that some
+    sparse/0 camera sees (`seen`: seen_faces, computed when None)."""
+    if seen is None:
+        seen = seen_faces(scene, gt)
     walls = seen & (gt_labels == WALL)
     up = truth.gravity
     wall_normals = gt.face_normals()[walls]
@@ -318,9 +397,10 @@ def evaluate_structure(run_dir: Path, scene: Path) -> dict:
     gt_mesh, gt_labels = read_true_mesh(Path(scene))
     cost = direction_errors_deg(pred_dirs, truth.wall_normals, truth.gravity)
     out["wall_directions"] = match_directions(cost)
-    seen = None
+    seen = visible = None
     if gt_mesh is not None and len(truth.wall_normals):
-        seen = seen_wall_area(Path(scene), truth, gt_mesh, gt_labels)
+        visible = seen_faces(Path(scene), gt_mesh)
+        seen = seen_wall_area(Path(scene), truth, gt_mesh, gt_labels, visible)
         for match in out["wall_directions"]:
             match["seen_area_m2"] = float(seen[match["true_index"]])
     recovered = recovered_directions(cost)
@@ -333,6 +413,10 @@ def evaluate_structure(run_dir: Path, scene: Path) -> dict:
                                  "exported": len(structure["wall_segments"]),
                                  "mean_abs_offset_m": float(np.mean(offsets)) if offsets else None,
                                  "max_abs_offset_m": max(offsets) if offsets else None}
+    if any(w.group is not None for w in truth.walls):
+        seen_walls = None if visible is None else seen_area_per_wall(truth, gt_mesh, gt_labels, visible)
+        out["facade_directions"] = facade_directions(truth, out["walls"], seen_walls)
+        out["facade_direction_summary"] = facade_summary(out["facade_directions"])
     if gt_mesh is not None:
         out["labels_3d"] = labels_3d(mesh, gt_mesh, gt_labels)
     out["labels_in_views"] = labels_in_views(mesh, Path(scene))
@@ -361,6 +445,14 @@ def format_table(m: dict) -> str:
     lines.append(f"wall segments          {ws['matched']}/{ws['true']} true walls matched ({ws['exported']} exported); "
                  f"offset errors (cm): " + ", ".join("n/a" if w["pred_index"] is None else f"{w['offset_error_m'] * 100:+.1f}"
                                                      for w in m["walls"]))
+    if "facade_direction_summary" in m:
+        fs = m["facade_direction_summary"]
+        seen_max = "n/a" if fs["seen_max"] is None else f"{fs['seen_max']:.2f}"
+        lines.append(f"facade directions      per building ({fs['buildings']} buildings): {fs['recovered']} of {fs['true']} "
+                     f"within {fs['tolerance_deg']:g} deg; seen {fs['seen_recovered']} of {fs['seen']}, max error {seen_max} deg")
+        lines.append("  building: errors (deg) [seen m^2]  " + "; ".join(
+            f"{u['building']}: " + ("none" if u["error_deg"] is None else f"{u['error_deg']:.2f}")
+            + (f" [{u['seen_area_m2']:.1f}]" if "seen_area_m2" in u else "") for u in m["facade_directions"]))
     names = list(contract.CLASS_NAMES) + ["overall"]
     lines.append("per-class accuracy %   " + " ".join(f"{n:>8}" for n in names))
     rows = []

@@ -24,9 +24,10 @@ class TruthError(ValueError):
 
 @dataclass
 class WallTruth:
-    normal: np.ndarray  # [3] unit, into the room
+    normal: np.ndarray  # [3] unit, into the room (out of the building for a facade)
     offset: float  # n.p + d = 0
     endpoints: np.ndarray  # [2, 3] on the floor
+    group: Optional[int] = None  # the building a facade belongs to; None: one room
 
     @property
     def midpoint(self) -> np.ndarray:
@@ -51,10 +52,13 @@ def _walls_from_record(records: list, path: Path) -> List[WallTruth]:
     walls = []
     for i, rec in enumerate(records):
         try:
+            group = rec.get("building")
             walls.append(WallTruth(np.asarray(rec["normal"], dtype=np.float64).reshape(3), float(rec["offset"]),
-                                   np.asarray(rec["endpoints"], dtype=np.float64).reshape(2, 3)))
+                                   np.asarray(rec["endpoints"], dtype=np.float64).reshape(2, 3),
+                                   None if group is None else int(group)))
         except (KeyError, TypeError, ValueError) as err:
-            raise TruthError(f"{path}: wall_segments[{i}] needs normal [3], offset and endpoints [2, 3] ({err})") from None
+            raise TruthError(f"{path}: wall_segments[{i}] needs normal [3], offset, endpoints [2, 3] and an "
+                             f"optional integer building ({err})") from None
     return walls
 
 

@@ -55,6 +55,7 @@ class SceneGeometry:
     wall_directions_deg: list[float]  # horizontal wall directions, canonical frame, in [0, 180)
     obstacles: list[np.ndarray] = field(default_factory=list)  # [M, 2] convex footprints (CCW)
     obstacle_heights: list[float] = field(default_factory=list)
+    building_count: int = 0  # urban: obstacles[:building_count] are the buildings, the rest street objects
     extent: float = 0.0  # half size of the ground (urban) or room radius (indoor)
 
 
@@ -319,6 +320,7 @@ def make_urban_block(
             obstacles.append(foot)
             heights.append(float(rng.uniform(5.0, 14.0)))
             break
+    building_count = len(obstacles)
     for foot, h in zip(obstacles, heights):
         color = np.clip(np.array([0.70, 0.62, 0.52]) * rng.uniform(0.7, 1.15, 3), 0, 1)
         _add_prism(builder, foot, 0.0, h, WALL, "facade", OTHER, "roof", color, int(rng.integers(1 << 30)), max_edge,
@@ -337,5 +339,5 @@ def make_urban_block(
         kind="urban", vertices=vertices, triangles=triangles, face_labels=labels, face_surface=surface_ids,
         surfaces=builder.surfaces, floor_polygon=None, ceiling_height=None,
         wall_directions_deg=sorted(set(round(d, 3) for d in directions)), obstacles=obstacles,
-        obstacle_heights=heights, extent=ground_half,
+        obstacle_heights=heights, building_count=building_count, extent=ground_half,
     )

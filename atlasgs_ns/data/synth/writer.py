@@ -79,20 +79,30 @@ def planes_record(geometry: SceneGeometry, world: WorldTransform) -> dict:
     }
 
 
+def _wall_record(a: np.ndarray, b: np.ndarray, inward: bool, height: float, world: WorldTransform) -> dict:
+    """The wall over the floor edge a -> b [2] of a CCW outline (canonical frame), its normal to the left of the
+    edge (into a room) when `inward`, else to the right (out of a building), in the world frame."""
+    edge = (b - a) / np.linalg.norm(b - a)
+    left = np.array([-edge[1], edge[0], 0.0])
+    normal = world.rotation @ (left if inward else -left)
+    ends = world.apply(np.array([[a[0], a[1], 0.0], [b[0], b[1], 0.0]]))
+    return {"normal": normal.tolist(), "offset": -float(normal @ ends[0]), "endpoints": ends.tolist(),
+            "height": float(height)}
+
+
 def wall_segments_record(geometry: SceneGeometry, world: WorldTransform) -> list:
-    """One entry per wall of an indoor room (world frame): unit normal into the room, offset d with
-    n.p + d = 0, the two ends on the floor and the wall height. Empty outdoors."""
-    if geometry.floor_polygon is None or geometry.ceiling_height is None:
-        return []
-    polygon = geometry.floor_polygon
+    """One entry per wall (world frame): unit normal, offset d with n.p + d = 0, the two ends on the floor
+    and the wall height. Indoors the room's walls, normals into the room; outdoors every facade of every
+    building, normals out into the street, with "building": the building's index."""
+    if geometry.floor_polygon is not None and geometry.ceiling_height is not None:
+        polygon = geometry.floor_polygon
+        return [_wall_record(polygon[i], polygon[(i + 1) % len(polygon)], True, geometry.ceiling_height, world)
+                for i in range(len(polygon))]
     out = []
-    for i in range(len(polygon)):
-        a, b = polygon[i], polygon[(i + 1) % len(polygon)]
-        edge = (b - a) / np.linalg.norm(b - a)
-        normal = world.rotation @ np.array([-edge[1], edge[0], 0.0])  # inward for a CCW outline
-        ends = world.apply(np.array([[a[0], a[1], 0.0], [b[0], b[1], 0.0]]))
-        out.append({"normal": normal.tolist(), "offset": -float(normal @ ends[0]), "endpoints": ends.tolist(),
-                    "height": float(geometry.ceiling_height)})
+    for index in range(geometry.building_count):
+        foot, height = geometry.obstacles[index], geometry.obstacle_heights[index]
+        out += [{**_wall_record(foot[i], foot[(i + 1) % len(foot)], False, height, world), "building": index}
+                for i in range(len(foot))]
     return out
 
 
