@@ -10,6 +10,7 @@ from atlasgs_ns.export.scene_defaults import (
     default_depth_trunc,
     default_voxel_size,
     exclude_outside_box,
+    input_scene_box,
     pixel_footprint,
     sfm_scene_box,
 )
@@ -89,6 +90,20 @@ def test_scene_box_margin_follows_the_scene_size():
     big = sfm_scene_box(np.array([[-24, -24, 0], [24, 24, 11]] * 200, dtype=float), np.array([[0, 0, 30.0]]))
     assert np.allclose(big.lo, [-26.4, -26.4, -2.4]) and np.allclose(big.hi, [26.4, 26.4, 32.4])  # 5 % of 48 m
     assert big.contains(np.array([[0, 0, 31.0], [0, 0, 33.0]])).tolist() == [True, False]
+
+
+def test_scene_box_takes_the_depth_priors_where_sfm_has_no_points():
+    """A room whose SfM points lie on the floor and furniture (a bare ceiling gets next to none) and whose aligned
+    depth priors see the 2.95 m ceiling: the box of both reaches it, the SfM box alone ends far below."""
+    rng = np.random.default_rng(0)
+    sfm = np.concatenate([rng.uniform([-3, -3, 0], [3, 3, 0.01], (300, 3)), rng.uniform([-1, -1, 0], [1, 1, 0.9], (200, 3))])
+    ceiling = rng.uniform([-3, -3, 2.95], [3, 3, 2.96], (400, 3))
+    cameras = rng.uniform([-1, -1, 1.4], [1, 1, 1.6], (20, 3))
+    sfm_only = input_scene_box(sfm, None, cameras)
+    assert sfm_only.hi[2] < 2.5 and not sfm_only.contains(ceiling).any()
+    both = input_scene_box(sfm, ceiling, cameras)
+    assert both.hi[2] > 2.95 and both.contains(ceiling).mean() > 0.99
+    assert np.allclose(input_scene_box(sfm, np.zeros((0, 3)), cameras).hi, sfm_only.hi)
 
 
 def test_crop_margin_follows_the_scene_size():

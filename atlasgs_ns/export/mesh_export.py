@@ -17,7 +17,7 @@ from atlasgs_ns.export.run_config import RunConfigError, read_run_config
 from atlasgs_ns.export.scene_defaults import (CELLS_ACROSS, CROP_MARGIN_FRACTION, DEPTH_MARGIN, DEPTH_PERCENTILE,
                                               MIN_BOX_MARGIN, MIN_VOXEL_M, default_crop_margin, default_depth_trunc,
                                               default_voxel_size, exclude_outside_box, exclude_unsupported,
-                                              pixel_footprint, sfm_scene_box, support_radius)
+                                              input_scene_box, pixel_footprint, support_radius)
 from atlasgs_ns.file_modes import replace_atomically
 from atlasgs_ns.fusion.frames import DepthFrame
 from atlasgs_ns.fusion.fuse import fuse_tsdf
@@ -53,9 +53,9 @@ class ExportAtlasGSMesh:
     """Depth beyond this distance (scene units) is ignored. Default: 1.1 x the 99.9th percentile of the
     rendered depth of the training views (after --exclude-background); printed and written to export.json."""
     exclude_background: bool = True
-    """Do not fuse pixels whose rendered point lies outside the box of the SfM points and cameras, grown by
-    max(0.5, 5 % of its largest side) per side: the sky has no SfM points, so what the model paints it with
-    (and far floaters) stays out of the TSDF. Needs the atlasgs-data parser's SfM points (else skipped)."""
+    """Do not fuse pixels whose rendered point lies outside the box of the SfM points, aligned depth-prior points
+    and cameras, grown by max(0.5, 5 % of its largest side) per side: the sky has neither, so what the model
+    paints it with (and far floaters) stays out of the TSDF. Needs the atlasgs-data parser's SfM points (else skipped)."""
     exclude_sky: Optional[bool] = None
     """Do not fuse pixels whose rendered point is farther than one support cell (largest side of the SfM box / 64)
     from every SfM point and depth-prior point aligned to them: the surfels that paint the sky float inside the
@@ -216,7 +216,7 @@ class ExportAtlasGSMesh:
     @staticmethod
     def _exclude_background(pipeline, frames: List[DepthFrame], outside_box: bool, unsupported: bool,
                             radius: Optional[float] = None) -> Tuple[List[DepthFrame], Optional[dict], Optional[dict]]:
-        """Frames without the pixels outside the SfM scene box (`outside_box`) and without those far from the
+        """Frames without the pixels outside the scene box of the SfM and depth-prior points (`outside_box`) and without those far from the
         inputs' surface (`unsupported`), and what each removed (None: not applied or no SfM points)."""
         from nerfstudio.utils.rich_utils import CONSOLE
 
@@ -226,16 +226,16 @@ class ExportAtlasGSMesh:
         if points is None:
             CONSOLE.print("No SfM points in the run's dataparser outputs: background and sky exclusion skipped")
             return frames, None, None
-        box = sfm_scene_box(points, np.stack([f.camera_center() for f in frames]))
+        priors = prior_points_original(pipeline)
+        box = input_scene_box(points, priors, np.stack([f.camera_center() for f in frames]))
         background = sky = None
         if outside_box:
             frames, background = _exclude_all(frames, lambda f: exclude_outside_box(f, box))
             CONSOLE.print(f"Background: {background['pixels']} rendered pixels ({background['percent']:.1f} %) lie "
-                          f"outside the SfM scene box {[round(v, 2) for v in box.lo]} .. "
+                          f"outside the scene box of the SfM and depth-prior points {[round(v, 2) for v in box.lo]} .. "
                           f"{[round(v, 2) for v in box.hi]}; not fused")
             background["box"] = [box.lo.tolist(), box.hi.tolist()]
         if unsupported:
-            priors = prior_points_original(pipeline)
             support = points if priors is None else np.concatenate([points, priors[box.contains(priors)]])
             radius = support_radius(box) if radius is None else float(radius)
             tree = cKDTree(support)

@@ -1,8 +1,9 @@
 """Export settings that follow the scene instead of indoor constants.
 
 From the rendered training views (metric DepthFrames) and the scene's SfM points:
-- the scene box: SfM points (0.5-99.5th percentile per axis) and camera centres, grown by
-  max(0.5, 5 % of its largest side) per side;
+- the scene box: SfM points and aligned depth-prior points (0.5-99.5th percentile per axis) and camera
+  centres, grown by max(0.5, 5 % of its largest side) per side. The priors are needed: a bare ceiling may get
+  2 SfM points, and a box of those alone ended 0.7 m under a 2.95 m ceiling (36 % of the pixels dropped);
 - background exclusion: pixels whose rendered point falls outside that box are not fused (far floaters);
 - sky exclusion (urban scenes): pixels whose rendered point is farther than one support cell (largest box
   side / 64, 0.64 m on urban-small) from every SfM point and aligned depth-prior point are not fused. The
@@ -56,7 +57,8 @@ class SceneBox:
 
 def sfm_scene_box(points: Float[np.ndarray, "N 3"], camera_centres: Float[np.ndarray, "M 3"],
                   margin: Optional[float] = None) -> SceneBox:
-    """Box of the SfM points (BOX_PERCENTILE..100-BOX_PERCENTILE per axis) and the camera centres, grown by
+    """Box of the input points (SfM, and aligned depth-prior points where there are any;
+    BOX_PERCENTILE..100-BOX_PERCENTILE per axis) and the camera centres, grown by
     `margin` per side (default max(MIN_BOX_MARGIN, BOX_MARGIN_FRACTION x its largest side))."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     centres = np.asarray(camera_centres, dtype=np.float64).reshape(-1, 3)
@@ -70,6 +72,16 @@ def sfm_scene_box(points: Float[np.ndarray, "N 3"], camera_centres: Float[np.nda
     if margin is None:
         margin = max(MIN_BOX_MARGIN, BOX_MARGIN_FRACTION * float(np.max(hi - lo)))
     return SceneBox(lo - margin, hi + margin)
+
+
+def input_scene_box(sfm_points: Float[np.ndarray, "N 3"], prior_points: Optional[Float[np.ndarray, "P 3"]],
+                    camera_centres: Float[np.ndarray, "M 3"]) -> SceneBox:
+    """sfm_scene_box of the SfM points together with the aligned depth-prior points (None: SfM alone): the
+    priors reach the textureless surfaces SfM hardly triangulates (a bare ceiling with 2 SfM points)."""
+    points = np.asarray(sfm_points, dtype=np.float64).reshape(-1, 3)
+    if prior_points is not None and len(prior_points):
+        points = np.concatenate([points, np.asarray(prior_points, dtype=np.float64).reshape(-1, 3)])
+    return sfm_scene_box(points, camera_centres)
 
 
 def default_crop_margin(box_side: float) -> float:
