@@ -4,8 +4,8 @@ against the ground truth's sky (gt/depth == 0, nearest pixel at the training res
     python benchmarks/urban_sky_exclusion.py --load-config RUN/config.yml --scene SCENE --out OUT.json
 
 For each rule: the share of the true sky pixels it removes (want 100 %) and of the true surface pixels it
-removes (want 0 %). Rules: accumulation below a threshold (the exporter's --min-accumulation), outside the SfM
-scene box (the exporter's --exclude-background), rendered depth beyond the farthest SfM point seen by that
+removes (want 0 %). Rules: accumulation below a threshold (the exporter's --min-accumulation), outside the scene
+box of the SfM and aligned depth-prior points (the exporter's --exclude-background; "SfM box" in the rule names), rendered depth beyond the farthest SfM point seen by that
 camera, and farther than r from every SfM and aligned depth-prior point (the exporter's --exclude-sky, at its
 default radius and at 0.5 / 1 m).
 """
@@ -54,7 +54,7 @@ def main() -> None:
     from scipy.spatial import cKDTree
 
     from atlasgs_ns.export.render_views import prior_points_original, sfm_points_original
-    from atlasgs_ns.export.scene_defaults import sfm_scene_box, support_radius
+    from atlasgs_ns.export.scene_defaults import input_scene_box, support_radius
     from atlasgs_ns.fusion.frames import DepthFrame
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -65,8 +65,8 @@ def main() -> None:
     _, pipeline, _, _ = eval_setup(args.load_config, test_mode="inference")
     points = sfm_points_original(pipeline)
     views = list(render_training_views(pipeline))
-    box = sfm_scene_box(points, np.stack([DepthFrame(d, K, V).camera_center() for d, _, K, V, _ in views]))
     priors = prior_points_original(pipeline)
+    box = input_scene_box(points, priors, np.stack([DepthFrame(d, K, V).camera_center() for d, _, K, V, _ in views]))
     support = points if priors is None else np.concatenate([points, priors[box.contains(priors)]])
     tree = cKDTree(support)
     radii = {"0.5 m": 0.5, "1 m": 1.0, f"the default {support_radius(box):.2f} m": support_radius(box)}

@@ -268,22 +268,16 @@ def seen_area_per_wall(truth: StructureTruth, gt: TriangleMesh, gt_labels: np.nd
     flat = centroids - np.outer(centroids @ up, up)
     out = np.zeros(len(truth.walls))
     for i, wall in enumerate(truth.walls):
-        ends = [e - (e @ up) * up for e in wall.endpoints]
-        along = ends[1] - ends[0]
-        t = np.clip((flat - ends[0]) @ along / max(float(along @ along), 1e-12), 0.0, 1.0)
-        foot = np.linalg.norm(flat - (ends[0] + t[:, None] * along), axis=1)
+        foot = point_segment_distance(flat, *(e - (e @ up) * up for e in wall.endpoints))
         member = ((np.abs(normals @ wall.normal) >= np.cos(np.radians(SEEN_DIRECTION_DEG)))
                   & (np.abs(centroids @ wall.normal + wall.offset) <= near) & (foot <= near))
         out[i] = float(areas[member].sum())
     return out
 
 
-def seen_wall_area(scene: Path, truth: StructureTruth, gt: TriangleMesh, gt_labels: np.ndarray,
-                   seen: Optional[np.ndarray] = None) -> np.ndarray:
+def seen_wall_area(truth: StructureTruth, gt: TriangleMesh, gt_labels: np.ndarray, seen: np.ndarray) -> np.ndarray:
     """float [K] area (m^2) of the true wall faces (gt [F faces], gt_labels [F]) of each true direction that some
-    sparse/0 camera sees (`seen`: seen_faces, computed when None)."""
-    if seen is None:
-        seen = seen_faces(scene, gt)
+    sparse/0 camera sees (`seen`: seen_faces)."""
     walls = seen & (gt_labels == WALL)
     up = truth.gravity
     wall_normals = gt.face_normals()[walls]
@@ -400,7 +394,7 @@ def evaluate_structure(run_dir: Path, scene: Path) -> dict:
     seen = visible = None
     if gt_mesh is not None and len(truth.wall_normals):
         visible = seen_faces(Path(scene), gt_mesh)
-        seen = seen_wall_area(Path(scene), truth, gt_mesh, gt_labels, visible)
+        seen = seen_wall_area(truth, gt_mesh, gt_labels, visible)
         for match in out["wall_directions"]:
             match["seen_area_m2"] = float(seen[match["true_index"]])
     recovered = recovered_directions(cost)

@@ -93,11 +93,11 @@ def _plane_record(plane: Optional[FittedPlane]) -> Optional[dict]:
             "rms_m": plane.rms, "num_cells": plane.num_cells}
 
 
-def point_segment_distance(p: Float[np.ndarray, "d"], a: Float[np.ndarray, "d"], b: Float[np.ndarray, "d"]) -> float:
-    """Distance from point p to the segment a-b (any dimension)."""
+def point_segment_distance(p: Float[np.ndarray, "... d"], a: Float[np.ndarray, "d"], b: Float[np.ndarray, "d"]):
+    """Distance from the point(s) p to the segment a-b (any dimension): a float for one point, [...] for many."""
     ab = b - a
     t = np.clip((p - a) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0)
-    return float(np.linalg.norm(p - (a + t * ab)))
+    return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
 
 
 def _segment_distance_2d(a: Float[np.ndarray, "2 2"], b: Float[np.ndarray, "2 2"]) -> float:
