@@ -34,7 +34,8 @@ def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
 
 
 def prior_alignments(scene: Path) -> tuple:
-    """(views sorted by name, their depth-prior files, their alignments) as the dataparser aligns them."""
+    """(views sorted by name, their depth-prior files, their alignments as the dataparser aligns them, the prior
+    kind of scene.json: "depth" or "disparity")."""
     from atlasgs_ns.data import contract
     from atlasgs_ns.data.colmap_model import read_colmap_model
     from atlasgs_ns.data.prior_seeds import depth_prior_seed_points
@@ -45,7 +46,7 @@ def prior_alignments(scene: Path) -> tuple:
     files = contract.list_map_files(scene / "depth_priors")
     priors = [files[Path(v.name).stem] for v in views]
     _, _, alignments = depth_prior_seed_points(model, views, priors, None, kind, 8)
-    return views, priors, alignments
+    return views, priors, alignments, kind
 
 
 def run_heights(config: Path, truth: dict, references: dict) -> dict:
@@ -118,8 +119,7 @@ def seed_heights(scene: Path, truth: dict, aligned: tuple) -> dict:
     from atlasgs_ns.data import contract
     from atlasgs_ns.data.prior_seeds import view_seeds
 
-    kind = json.loads((scene / "scene.json").read_text())["depth_prior"]
-    views, priors, alignments = aligned
+    views, priors, alignments, kind = aligned
     up = np.asarray(truth["gravity"], dtype=np.float64)
     walls = [np.asarray(s["endpoints"], dtype=np.float64) for s in truth.get("wall_segments", [])]
     groups: dict = {}
@@ -156,7 +156,7 @@ def prior_optimum(scene: Path, truth: dict, aligned: tuple) -> dict:
 
     from atlasgs_ns.data import contract
 
-    views, priors, alignments = aligned
+    views, priors, alignments, kind = aligned
     up = np.asarray(truth["gravity"], dtype=np.float64)
     sums = {}
     for view, path, alignment in zip(views, priors, alignments):
@@ -170,7 +170,7 @@ def prior_optimum(scene: Path, truth: dict, aligned: tuple) -> dict:
         camera_height = float((-rotation.T @ translation) @ up)
         usable = valid & (z > 0)
         aligned_prior = alignment.scale * prior + alignment.shift
-        if json.loads((scene / "scene.json").read_text())["depth_prior"] == "disparity":
+        if kind == "disparity":
             aligned_prior = 1.0 / np.where(aligned_prior > 0, aligned_prior, np.nan)
         view_weight = 1.0 / (usable.sum() * float(np.mean(z[usable])) ** 2)
         for name, cls, height in (("floor", FLOOR, -float(truth["floor_offset"])), ("ceiling", CEILING, truth.get("ceiling_offset"))):
