@@ -567,7 +567,7 @@ def test_eval_structure_counts_the_directions_the_cameras_see(make_tiny_scene, t
 
 
 def _box_facades(centre, size, yaw_deg, building):
-    """The four facades (outward normals) of a box building, as WallTruth, and their segment dicts."""
+    """The four facades (outward normals) of a box building, as WallTruth."""
     from atlasgs_ns.eval.structure_truth import WallTruth
 
     c, s_ = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
