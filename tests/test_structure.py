@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -200,6 +201,33 @@ def test_a_thick_wall_is_fitted_through_its_middle():
     segments = fit_wall_segments(mesh, np.array([0.0, 0.0, 1.0]), np.array([1.0, 1.5, 1.2]), FitConfig())
     assert len(segments) == 1
     assert abs(segments[0].offset) < 0.01 and segments[0].normal[0] > math.cos(math.radians(1.0))
+
+
+def _wall_with_slanted_strip(slant_deg: float, strip: float, seed: int = 0) -> TriangleMesh:
+    """The 4 m wall x = 0 of _wall_grid plus a strip `strip` wide (from y = 0.5) of its surface reconstructed
+    `slant_deg` off it: from 8.5 cm in front of the wall back towards it (a rough facade's slanted slab)."""
+    wall = _wall_grid(relief=0.0, depth_noise=0.01, step=0.02, width=4.0, seed=seed)
+    layer = _wall_grid(relief=0.0, depth_noise=0.01, step=0.02, width=strip, seed=seed + 1)
+    v = layer.vertices.copy()
+    v[:, 0] += 0.085 - math.tan(math.radians(slant_deg)) * v[:, 1]
+    v[:, 1] += 0.5
+    return TriangleMesh(np.concatenate([wall.vertices, v]), np.concatenate([wall.faces, layer.faces + len(wall.vertices)]),
+                        None, np.concatenate([wall.vertex_probs, layer.vertex_probs]))
+
+
+@pytest.mark.parametrize("slant_deg, strip", [(6.0, 0.8), (10.0, 0.5)])
+def test_a_slanted_strip_of_a_wall_is_no_wall_of_its_own(slant_deg, strip):
+    """The strip's part beyond the inlier band is too slanted to join the wall as a layer; left in the pool it
+    became a second, slanted segment on the same wall (urban-small: one beside a 2.3 m facade, matched instead
+    of it). Taken out with the wall's slab, the wall is one segment and keeps its direction."""
+    up, inside = np.array([0.0, 0.0, 1.0]), np.array([1.0, 1.5, 1.2])
+    mesh = _wall_with_slanted_strip(slant_deg, strip)
+    segments = fit_wall_segments(mesh, up, inside, FitConfig())
+    assert len(segments) == 1
+    assert segments[0].normal[0] > math.cos(math.radians(0.5)) and abs(segments[0].offset) < 0.01
+    assert segments[0].length == pytest.approx(4.0, abs=0.1)
+    alone = fit_wall_segments(mesh, up, inside, replace(FitConfig(), consume_band=1.0))  # the band only
+    assert len(alone) == 2 and min(abs(s.normal[0]) for s in alone) < math.cos(math.radians(slant_deg - 1.0))
 
 
 def test_wall_directions_keep_close_buildings_apart_and_parallel_walls_together():

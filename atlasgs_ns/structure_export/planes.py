@@ -69,6 +69,12 @@ class FitConfig:
     distance of it before its inliers are taken: the plane moves to the middle of a surface thicker than the
     inlier band instead of staying on the slice the hypothesis cut (urban-small: 8 of 14 facade directions
     within 2 deg against 6 without)."""
+    consume_band: float = 3.0
+    """Each wall run takes out of the pool, besides its members, the cells within consume_band x distance of its
+    plane that face it and lie along it: the rest of the wall's thickness. They do not join its fit. Left in the
+    pool, they won later fits as slanted second segments of the same wall (urban-small, 4 RANSAC seeds: 9.25 of 14
+    per-building facade directions within 2 deg on average against 8.0 with the inlier band alone; 2 x distance: 8.75;
+    joining the slab to the fit: 8.3). 1 takes the members only."""
     direction_merge_deg: float = 3.0
     """Wall segments of one wall group whose azimuths lie within this of a wall direction's count towards it
     (structure.json 'wall_directions'); the rest start directions of their own."""
@@ -312,10 +318,21 @@ def fit_wall_segments(mesh, gravity: np.ndarray, inside: Optional[np.ndarray] = 
                 continue
             groups.append(idx)
             fruitless = 0
+            free[_slab(pool, idx, points, face_normals, normal, offset, along, cos_face, config)] = False
     groups = _merge_layers(groups, points, weights, g, inside, config)
     segments = [_segment(points[idx], weights[idx], g, inside) for idx in groups]
     segments.sort(key=lambda s: -s.inlier_area)
     return segments
+
+
+def _slab(pool: np.ndarray, run: np.ndarray, points: np.ndarray, face_normals: np.ndarray, normal: np.ndarray,
+          offset: float, along: np.ndarray, cos_face: float, config: FitConfig) -> np.ndarray:
+    """The cells of `pool` in the slab of a wall run: within consume_band x distance of its plane, facing it,
+    and within the run's extent along the wall."""
+    t = points[run] @ along
+    cand = pool[np.abs(points[pool] @ normal + offset) <= config.consume_band * config.distance]
+    tc = points[cand] @ along
+    return cand[(np.abs(face_normals[cand] @ normal) >= cos_face) & (tc >= t.min()) & (tc <= t.max())]
 
 
 def _merge_layers(groups: List[np.ndarray], points: np.ndarray, weights: np.ndarray, g: np.ndarray,
