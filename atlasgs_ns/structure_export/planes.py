@@ -74,7 +74,9 @@ class FitConfig:
     plane that face it and lie along it: the rest of the wall's thickness. They do not join its fit. Left in the
     pool, they won later fits as slanted second segments of the same wall (urban-small, 4 RANSAC seeds: 9.25 of 14
     per-building facade directions within 2 deg on average against 8.0 with the inlier band alone; 2 x distance: 8.75;
-    joining the slab to the fit: 8.3). 1 takes the members only."""
+    joining the slab to the fit: 8.3). It costs the walls' offsets a little: on 6 small-scene exports their mean
+    error is 2.76 against 2.37 cm (the plane stays on its slice of the slab; moving it to the slab's middle gave
+    2.60 indoors and worse on the city block). 1 takes the members only."""
     direction_merge_deg: float = 3.0
     """Wall segments of one wall group whose azimuths lie within this of a wall direction's count towards it
     (structure.json 'wall_directions'); the rest start directions of their own."""
