@@ -230,6 +230,24 @@ def test_a_slanted_strip_of_a_wall_is_no_wall_of_its_own(slant_deg, strip):
     assert len(alone) == 2 and min(abs(s.normal[0]) for s in alone) < math.cos(math.radians(slant_deg - 1.0))
 
 
+@pytest.mark.parametrize("gap, segments", [(0.12, 1), (0.3, 2)])
+def test_a_small_parallel_sheet_near_a_wall_is_a_layer_of_it(gap, segments):
+    """A 0.8 x 1 m sheet of wall faces `gap` in front of a 4 m wall (a TSDF's second sheet beside a thick wall:
+    every 600-step small-scene export had such ghosts 9 to 15 cm from its walls, drawn as doubled walls in the
+    floor plan) joins the wall; 30 cm away it stays a wall of its own."""
+    up, inside = np.array([0.0, 0.0, 1.0]), np.array([1.0, 1.5, 1.2])
+    wall = _wall_grid(relief=0.0, depth_noise=0.005, step=0.02, width=4.0)
+    sheet = _wall_grid(relief=0.0, depth_noise=0.005, step=0.02, width=0.8, height=1.0, seed=1)
+    v = sheet.vertices + np.array([gap, 1.5, 0.5])
+    mesh = TriangleMesh(np.concatenate([wall.vertices, v]), np.concatenate([wall.faces, sheet.faces + len(wall.vertices)]),
+                        None, np.concatenate([wall.vertex_probs, sheet.vertex_probs]))
+    found = fit_wall_segments(mesh, up, inside, FitConfig())
+    assert len(found) == segments
+    assert found[0].normal[0] > math.cos(math.radians(1.0))
+    assert abs(found[0].offset) < 0.02  # a joined sheet pulls the wall by its share of the area (about 10 %)
+    assert found[0].length == pytest.approx(4.0, abs=0.1)
+
+
 def test_wall_directions_keep_close_buildings_apart_and_parallel_walls_together():
     """Parallel walls within the merge angle share a direction (area-weighted azimuth); walls 5 deg apart
     (two buildings at their own yaws) keep their own; support sums to 1."""
@@ -312,7 +330,7 @@ def test_wall_directions_are_merged_per_building():
 
 def test_fit_thresholds_follow_the_voxel():
     fit = FitConfig().for_voxel(0.03)
-    assert (fit.distance, fit.cell, fit.gap, fit.merge_distance) == pytest.approx((0.09, 0.09, 0.9, 0.3))
+    assert (fit.distance, fit.cell, fit.gap, fit.merge_distance) == pytest.approx((0.09, 0.09, 0.9, 0.6))
     assert fit.min_area == pytest.approx(1.8) and fit.max_wall_tilt_deg == FitConfig().max_wall_tilt_deg
     assert FitConfig().for_voxel(0.01) == FitConfig()
 

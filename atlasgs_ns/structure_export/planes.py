@@ -53,8 +53,11 @@ class FitConfig:
     gap: float = 0.3
     """Inliers further apart than this along the wall start a new segment."""
     merge_angle_deg: float = 5.0
-    merge_distance: float = 0.1
-    """Runs of faces this parallel and this close to a wall's plane are layers of that wall and join it."""
+    merge_distance: float = 0.2
+    """Runs of faces this parallel and this close to a wall's plane are layers of that wall and join it. Every
+    600-step small-scene export had small second sheets 9 to 15 cm beside its walls, drawn as doubled walls in the
+    floor plan: at 0.1 its six exports had 8 to 10 segments for their 5 or 6 walls, at 0.2 5 to 8, the wall
+    directions and offsets the same (2.75 against 2.76 cm)."""
     max_planes: int = 32
     iterations: int = 2000
     sample: int = 20000
