@@ -8,7 +8,7 @@ seed plus the mean per variant.
 
 A variant is `default` or comma-separated FitConfig fields (`consume_band=3,refine_band=2`), applied after the
 export's voxel scaling (FitConfig.for_voxel). Camera centres (which side of a wall is inside) are those of the
-scene's sparse/0 images. Counted: the true wall directions recovered within 2 deg (one-to-one) and, on scenes
+scene's COLMAP model (sparse/0). Counted: the true wall directions recovered within 2 deg (one-to-one) and, on scenes
 whose ground truth names buildings, the per-building facade directions within 2 deg.
 """
 
@@ -42,10 +42,9 @@ def parse_variant(text: str) -> Dict[str, float]:
 
 def refit(export_dir: Path, scene: Path, out_dir: Path, seed: int, settings: Dict[str, float]) -> dict:
     """structure.json of `export_dir`'s semantic mesh refitted with `settings` and `seed` into `out_dir`, scored."""
-    import pycolmap
-
     from atlasgs_ns.atlanta.frames import PlaneEstimate
     from atlasgs_ns.data.contract import CLASS_NAMES
+    from atlasgs_ns.eval.eval_mesh import find_sparse_dir, load_colmap_cameras
     from atlasgs_ns.eval.eval_structure import evaluate_structure
     from atlasgs_ns.fusion import read_mesh
     from atlasgs_ns.structure_export.planes import FitConfig
@@ -57,7 +56,7 @@ def refit(export_dir: Path, scene: Path, out_dir: Path, seed: int, settings: Dic
     planes = PlaneEstimate(np.asarray(old["gravity"], dtype=np.float64),
                            None if old["floor"] is None else old["floor"]["offset"],
                            None if old["ceiling"] is None else old["ceiling"]["offset"], source="learned plane indicators")
-    centres = np.stack([im.projection_center() for im in pycolmap.Reconstruction(str(scene / "sparse" / "0")).images.values()])
+    centres = np.stack([-c.viewmat[:3, :3].T @ c.viewmat[:3, 3] for c in load_colmap_cameras(find_sparse_dir(scene))])
     structure = build_structure(read_mesh(export_dir / "mesh_semantic.ply"), planes, centres, CLASS_NAMES, fit)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "structure.json").write_text(json.dumps(structure))

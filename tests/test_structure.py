@@ -211,8 +211,7 @@ def _wall_with_slanted_strip(slant_deg: float, strip: float, seed: int = 0) -> T
     v = layer.vertices.copy()
     v[:, 0] += 0.085 - math.tan(math.radians(slant_deg)) * v[:, 1]
     v[:, 1] += 0.5
-    return TriangleMesh(np.concatenate([wall.vertices, v]), np.concatenate([wall.faces, layer.faces + len(wall.vertices)]),
-                        None, np.concatenate([wall.vertex_probs, layer.vertex_probs]))
+    return concatenate_meshes([wall, TriangleMesh(v, layer.faces, None, layer.vertex_probs)])
 
 
 @pytest.mark.parametrize("slant_deg, strip", [(6.0, 0.8), (10.0, 0.5)])
@@ -239,8 +238,7 @@ def test_a_small_parallel_sheet_near_a_wall_is_a_layer_of_it(gap, segments):
     wall = _wall_grid(relief=0.0, depth_noise=0.005, step=0.02, width=4.0)
     sheet = _wall_grid(relief=0.0, depth_noise=0.005, step=0.02, width=0.8, height=1.0, seed=1)
     v = sheet.vertices + np.array([gap, 1.5, 0.5])
-    mesh = TriangleMesh(np.concatenate([wall.vertices, v]), np.concatenate([wall.faces, sheet.faces + len(wall.vertices)]),
-                        None, np.concatenate([wall.vertex_probs, sheet.vertex_probs]))
+    mesh = concatenate_meshes([wall, TriangleMesh(v, sheet.faces, None, sheet.vertex_probs)])
     found = fit_wall_segments(mesh, up, inside, FitConfig())
     assert len(found) == segments
     assert found[0].normal[0] > math.cos(math.radians(1.0))

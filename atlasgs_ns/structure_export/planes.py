@@ -307,9 +307,11 @@ def fit_wall_segments(mesh, gravity: np.ndarray, inside: Optional[np.ndarray] = 
             if len(band) < 3:
                 break
             normal, offset = _weighted_plane(points[band], weights[band], normal)
-        near = np.abs(points[pool] @ normal + offset) <= config.distance
+        distance = np.abs(points[pool] @ normal + offset)
         # faces of a neighbouring wall near the corner are close to the plane but face elsewhere: they stay
-        members = pool[near & (np.abs(face_normals[pool] @ normal) >= cos_face)]
+        facing = np.abs(face_normals[pool] @ normal) >= cos_face
+        near = distance <= config.distance
+        members = pool[near & facing]
         fruitless += 1
         if len(members) < 3 or abs(normal @ g) > sin_plane:
             free[pool[near]] = False  # not a wall plane: its faces leave the pool
@@ -317,27 +319,20 @@ def fit_wall_segments(mesh, gravity: np.ndarray, inside: Optional[np.ndarray] = 
         free[members] = False
         along = np.cross(g, normal)
         along /= np.linalg.norm(along)
-        for run in _runs(points[members] @ along, config.gap):
+        member_t = points[members] @ along
+        slab = pool[(distance <= config.consume_band * config.distance) & facing]  # see FitConfig.consume_band
+        slab_t = points[slab] @ along
+        for run in _runs(member_t, config.gap):
             idx = members[run]
             if weights[idx].sum() < config.min_area or len(idx) < 3:
                 continue
             groups.append(idx)
             fruitless = 0
-            free[_slab(pool, idx, points, face_normals, normal, offset, along, cos_face, config)] = False
+            free[slab[(slab_t >= member_t[run].min()) & (slab_t <= member_t[run].max())]] = False
     groups = _merge_layers(groups, points, weights, g, inside, config)
     segments = [_segment(points[idx], weights[idx], g, inside) for idx in groups]
     segments.sort(key=lambda s: -s.inlier_area)
     return segments
-
-
-def _slab(pool: np.ndarray, run: np.ndarray, points: np.ndarray, face_normals: np.ndarray, normal: np.ndarray,
-          offset: float, along: np.ndarray, cos_face: float, config: FitConfig) -> np.ndarray:
-    """The cells of `pool` in the slab of a wall run: within consume_band x distance of its plane, facing it,
-    and within the run's extent along the wall."""
-    t = points[run] @ along
-    cand = pool[np.abs(points[pool] @ normal + offset) <= config.consume_band * config.distance]
-    tc = points[cand] @ along
-    return cand[(np.abs(face_normals[cand] @ normal) >= cos_face) & (tc >= t.min()) & (tc <= t.max())]
 
 
 def _merge_layers(groups: List[np.ndarray], points: np.ndarray, weights: np.ndarray, g: np.ndarray,
