@@ -154,7 +154,8 @@ def test_wall_segments_of_a_rotated_room(noise):
     for n, d, length in truth:
         seg = max(segments, key=lambda s: s.normal @ n)
         assert math.degrees(math.acos(min(1.0, seg.normal @ n))) < (0.05 if noise == 0 else 0.5)
-        assert abs(seg.offset - d) < 0.002
+        middle = seg.endpoints(0.0, world.up).mean(0)  # the fitted plane where the wall is (not at the origin, metres
+        assert abs(middle @ n + d) < 0.002  # away, where a 0.05 deg turn alone moves it by 2.6 mm)
         assert abs(seg.length - length) < 0.15  # the ends are the 0.5 / 99.5 % of the inlier faces
         assert seg.rms == pytest.approx(noise / math.sqrt(3), abs=0.001)  # of face centroids: 3-vertex means
         assert seg.inlier_area == pytest.approx(length * geo.ceiling_height, rel=0.12)
@@ -227,6 +228,32 @@ def test_a_slanted_strip_of_a_wall_is_no_wall_of_its_own(slant_deg, strip):
     assert segments[0].length == pytest.approx(4.0, abs=0.1)
     alone = fit_wall_segments(mesh, up, inside, replace(FitConfig(), consume_band=1.0))  # the band only
     assert len(alone) == 2 and min(abs(s.normal[0]) for s in alone) < math.cos(math.radians(slant_deg - 1.0))
+
+
+def test_a_segment_on_a_diagonal_slice_of_a_thick_wall_gets_the_wall_direction():
+    """A wall 12 cm thick (cells spread over four inlier bands, all facing it) whose segment came from a slice
+    crossing it 1.5 deg off (what RANSAC's band can take from a thick facade): the refit to the slab, its ends
+    left out, turns the segment onto the wall; its offset stays the members'."""
+    from atlasgs_ns.structure_export.planes import WallSegment, _refined_direction, _segment
+
+    rng = np.random.default_rng(0)
+    y, z = rng.uniform(0, 4, 20000), rng.uniform(0, 2.5, 20000)
+    points = np.stack([rng.uniform(-0.06, 0.06, 20000), y, z], 1)
+    weights, normals = np.full(20000, 1e-3), np.tile([1.0, 0.0, 0.0], (20000, 1))
+    up, inside = np.array([0.0, 0.0, 1.0]), np.array([1.0, 1.5, 1.2])
+    slant = math.radians(1.5)
+    members = np.nonzero(np.abs(points[:, 0] - math.tan(slant) * (points[:, 1] - 2.0)) <= 0.03)[0]
+    seg = _segment(points[members], weights[members], up, inside)
+    assert math.degrees(math.acos(seg.normal[0])) > 1.0
+    config = FitConfig()
+    cos_face = math.cos(math.radians(config.max_face_angle_deg))
+    refit = _refined_direction(seg, members, points, weights, normals, up, cos_face, config)
+    assert isinstance(refit, WallSegment)
+    assert math.degrees(math.acos(min(1.0, refit.normal[0]))) < 0.3
+    assert refit.offset == pytest.approx(-float(refit.normal @ points[members].mean(0)), abs=1e-6)
+    assert refit.length == pytest.approx(seg.length, abs=0.05)
+    short = replace(seg, t_range=(seg.t_range[0], seg.t_range[0] + 2 * config.gap))  # nothing left between the gaps
+    assert _refined_direction(short, members, points, weights, normals, up, cos_face, config) is short
 
 
 @pytest.mark.parametrize("gap, segments", [(0.12, 1), (0.3, 2)])

@@ -80,6 +80,16 @@ class FitConfig:
     joining the slab to the fit: 8.3). It costs the walls' offsets a little: on 6 small-scene exports their mean
     error is 2.76 against 2.37 cm (the plane stays on its slice of the slab; moving it to the slab's middle gave
     2.60 indoors and worse on the city block). 1 takes the members only."""
+    direction_band: float = 3.0
+    direction_trim: float = 1.0
+    """Each segment's normal is refitted to its wall's slab: the wall cells within direction_band x distance of
+    its plane that face it, along its extent less `gap` at each end (the corners, where the neighbouring walls'
+    cells lie), then twice to those within direction_trim x distance of the refitted plane; the offset stays the
+    members'. The members are one inlier slice of a slab a few bands thick, which can cross it diagonally.
+    urban-small, 4 RANSAC seeds: 11.5 of 14 per-building facade directions within 2 deg against 9.25 (5 bands
+    and a 1.5 trim, 2 seeds: 10.5); 6 small-scene exports: the same direction counts, the rotated world's corner 3.68
+    and 2.14 deg against 7.31 and 2.87, mean wall offset error 2.43 against 2.75 cm. It can also land on one
+    of two sheets crossing at 3 deg (1.2 deg off where the layer merge alone gives 0.1). 0 = off."""
     direction_merge_deg: float = 3.0
     """Wall segments of one wall group whose azimuths lie within this of a wall direction's count towards it
     (structure.json 'wall_directions'); the rest start directions of their own."""
@@ -331,6 +341,9 @@ def fit_wall_segments(mesh, gravity: np.ndarray, inside: Optional[np.ndarray] = 
             free[slab[(slab_t >= member_t[run].min()) & (slab_t <= member_t[run].max())]] = False
     groups = _merge_layers(groups, points, weights, g, inside, config)
     segments = [_segment(points[idx], weights[idx], g, inside) for idx in groups]
+    if config.direction_band > 0:  # see FitConfig.direction_band
+        segments = [_refined_direction(seg, idx, points, weights, face_normals, g, cos_face, config)
+                    for seg, idx in zip(segments, groups)]
     segments.sort(key=lambda s: -s.inlier_area)
     return segments
 
@@ -373,3 +386,31 @@ def _segment(points: np.ndarray, weights: np.ndarray, g: np.ndarray, inside: Opt
                        height_range=(float(h.min()), float(h.max())),
                        tilt_deg=float(math.degrees(math.asin(min(1.0, abs(normal @ g))))))
 
+
+def _refined_direction(seg: WallSegment, idx: np.ndarray, points: np.ndarray, weights: np.ndarray,
+                       face_normals: np.ndarray, g: np.ndarray, cos_face: float, config: FitConfig) -> WallSegment:
+    """`seg` (the least-squares plane of its members, indices `idx` into the wall cells points [N, 3], weights [N],
+    face_normals [N, 3]) with its normal refitted to its slab (FitConfig.direction_band); unchanged where its
+    extent is shorter than two gaps or the slab has fewer than 3 cells."""
+    lo, hi = seg.t_range[0] + config.gap, seg.t_range[1] - config.gap
+    if hi <= lo:
+        return seg
+    t = points @ seg.along
+    along_it = (t >= lo) & (t <= hi)
+    normal, offset = seg.normal, seg.offset
+    for band in (config.direction_band, config.direction_trim, config.direction_trim):
+        near = (np.abs(points @ normal + offset) <= band * config.distance) & (np.abs(face_normals @ normal) >= cos_face)
+        slab = along_it & near
+        if slab.sum() < 3:
+            return seg
+        normal, offset = _weighted_plane(points[slab], weights[slab], normal)
+    w = weights[idx]
+    centroid = (w[:, None] * points[idx]).sum(0) / w.sum()
+    offset = -float(normal @ centroid)
+    along = np.cross(g, normal)
+    along /= np.linalg.norm(along)
+    member_t = points[idx] @ along
+    lo, hi = np.percentile(member_t, [0.5, 99.5])
+    return replace(seg, normal=normal, offset=offset, along=along, t_range=(float(lo), float(hi)),
+                   rms=_weighted_rms(points[idx] @ normal + offset, w),
+                   tilt_deg=float(math.degrees(math.asin(min(1.0, abs(normal @ g))))))
