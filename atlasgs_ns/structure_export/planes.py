@@ -375,6 +375,13 @@ def _segment(points: np.ndarray, weights: np.ndarray, g: np.ndarray, inside: Opt
     centroid = (weights[:, None] * points).sum(0) / weights.sum()
     normal, offset = _weighted_plane(points, weights, np.asarray(inside) - centroid if inside is not None else
                                      np.ones(3))
+    return _wall_segment(points, weights, normal, offset, g)
+
+
+def _wall_segment(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, offset: float,
+                  g: np.ndarray) -> WallSegment:
+    """One run of wall faces (points [n, 3], weights [n]) as a segment of the plane (normal, offset): its extent
+    along the wall and in height, inlier area and RMS distance."""
     along = np.cross(g, normal)
     along /= np.linalg.norm(along)
     t = points @ along
@@ -385,7 +392,6 @@ def _segment(points: np.ndarray, weights: np.ndarray, g: np.ndarray, inside: Opt
                        num_cells=int(len(points)), along=along, t_range=(float(lo), float(hi)),
                        height_range=(float(h.min()), float(h.max())),
                        tilt_deg=float(math.degrees(math.asin(min(1.0, abs(normal @ g))))))
-
 
 def _refined_direction(seg: WallSegment, idx: np.ndarray, points: np.ndarray, weights: np.ndarray,
                        face_normals: np.ndarray, g: np.ndarray, cos_face: float, config: FitConfig) -> WallSegment:
@@ -404,13 +410,6 @@ def _refined_direction(seg: WallSegment, idx: np.ndarray, points: np.ndarray, we
         if slab.sum() < 3:
             return seg
         normal, offset = _weighted_plane(points[slab], weights[slab], normal)
-    w = weights[idx]
-    centroid = (w[:, None] * points[idx]).sum(0) / w.sum()
-    offset = -float(normal @ centroid)
-    along = np.cross(g, normal)
-    along /= np.linalg.norm(along)
-    member_t = points[idx] @ along
-    lo, hi = np.percentile(member_t, [0.5, 99.5])
-    return replace(seg, normal=normal, offset=offset, along=along, t_range=(float(lo), float(hi)),
-                   rms=_weighted_rms(points[idx] @ normal + offset, w),
-                   tilt_deg=float(math.degrees(math.asin(min(1.0, abs(normal @ g))))))
+    members, w = points[idx], weights[idx]
+    centroid = (w[:, None] * members).sum(0) / w.sum()
+    return _wall_segment(members, w, normal, -float(normal @ centroid), g)
