@@ -6,7 +6,8 @@ count that grows as it goes (rows of its SQLite database, files written), polled
 
 from __future__ import annotations
 
-import sqlite3
+import subprocess
+import sys
 import threading
 from pathlib import Path
 from typing import Callable, TypeVar
@@ -27,12 +28,22 @@ def make_progress(enabled: bool) -> Callable:
     return progress
 
 
+_COUNT_ROWS = ("import sqlite3, sys\n"
+               "with sqlite3.connect(f'file:{sys.argv[1]}?mode=ro', uri=True, timeout=0.2) as c:\n"
+               "    print(c.execute(f'SELECT COUNT(*) FROM {sys.argv[2]}').fetchone()[0])\n")
+
+
 def count_rows(database: Path, table: str) -> int:
-    """Rows of `table` in a COLMAP database being written by another thread (0 while it is not readable)."""
+    """Rows of `table` in a COLMAP database that pycolmap is writing in this process (0 while it is not
+    readable), counted by a child process: Python's sqlite3 and pycolmap's SQLite are two copies of the
+    library, and a connection of one opened and closed in the process where the other writes drops the other's
+    file locks (SQLite's "multiple copies" hazard); read that way, the growing database once crashed a test run
+    with SIGBUS."""
     try:
-        with sqlite3.connect(f"file:{database}?mode=ro", uri=True, timeout=0.2) as connection:
-            return int(connection.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0])
-    except sqlite3.Error:
+        done = subprocess.run([sys.executable, "-S", "-c", _COUNT_ROWS, str(database), table],
+                              capture_output=True, text=True, timeout=10)
+        return int(done.stdout) if done.returncode == 0 else 0
+    except (subprocess.TimeoutExpired, ValueError, OSError):
         return 0
 
 
