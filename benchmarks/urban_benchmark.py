@@ -89,17 +89,41 @@ def table(results: dict) -> str:
     return "\n".join(rows)
 
 
+def merge(paths: list, out: Path) -> None:
+    """The results of several runs (one results.json each) into out/results.json and out/table.md; a run that
+    left no file (cut off by the call's time limit) is named and skipped."""
+    results = {}
+    for path in paths:
+        if not path.is_file():
+            print(f"urban_benchmark: {path}: no results (the run did not finish)")
+            continue
+        results.update(json.loads(path.read_text()))
+    out.mkdir(parents=True, exist_ok=True)
+    replace_atomically(out / "results.json", json.dumps(results, indent=2).encode("utf-8"))
+    text = table(results)
+    replace_atomically(out / "table.md", (text + "\n").encode("utf-8"))
+    print(text)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scene", type=Path, required=True)
-    ap.add_argument("--mode", choices=("cpu", "gpu"), required=True)
+    ap.add_argument("--scene", type=Path)
+    ap.add_argument("--mode", choices=("cpu", "gpu"))
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--runs", type=Path, default=Path("/tmp/runs_urban"))
     ap.add_argument("--reuse-training", action="store_true",
                     help="keep an existing OUT/NAME.train.json (finished training): export and evaluate only")
+    ap.add_argument("--merge", type=Path, nargs="+",
+                    help="no training: the results.json files of runs made one method each (at the same time) into "
+                         "OUT/results.json and OUT/table.md")
     args = ap.parse_args()
+    if args.merge:
+        merge(args.merge, args.out)
+        return
+    if args.scene is None or args.mode is None:
+        ap.error("--scene and --mode are required (unless --merge)")
     if args.mode == "cpu" and args.steps != CPU_STEPS:
         raise SystemExit(f"urban_benchmark: error: --mode cpu trains the {CPU_VARIANT} variant's {CPU_STEPS}-step "
                          f"schedule; got --steps {args.steps}")

@@ -112,3 +112,36 @@ def test_every_ns_train_flag_the_benchmarks_and_docs_spell_is_a_config_field():
     flags = {f for path in sources for f in re.findall(r"--(?:pipeline|machine)\.[a-z0-9_.-]+[a-z0-9]", path.read_text())}
     assert flags, "no flags found: the pattern no longer matches the scripts"
     assert [f for f in sorted(flags) if not _config_has(config, f)] == []
+
+
+def test_urban_concurrent_starts_one_run_per_method_then_merges_their_results():
+    result = _run("urban", "U", "500", "400", env={"CONCURRENT": "1", "METHODS": "atlasgs-urban splatfacto"})
+    assert result.returncode == 0, result.stderr
+    runs = [c for c in _dry_commands(result.stdout) if "urban_benchmark.py" in c]
+    assert len(runs) == 3, runs
+    started = sorted(re.search(r"--methods (\S+) --out (\S+)", c).groups() for c in runs[:2])  # in either order
+    assert started == [("atlasgs-urban", "/tmp/urban/atlasgs-urban"), ("splatfacto", "/tmp/urban/splatfacto")]
+    assert all("--scene U --mode gpu --steps 500" in c for c in runs[:2])
+    assert "--merge" in runs[2] and runs[2].endswith("--out /tmp/urban")
+    limits = [int(m.group(1)) for c in _dry_commands(result.stdout) for m in [re.match(r"timeout (\d+):", c)] if m]
+    assert len(limits) == 2 and all(390 <= t <= 400 for t in limits)
+
+
+def test_urban_merge_joins_the_runs_and_names_a_missing_one(tmp_path, capsys):
+    import importlib.util
+    import json
+
+    spec = importlib.util.spec_from_file_location("urban_benchmark", REPO / "benchmarks" / "urban_benchmark.py")
+    urban = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(urban)
+    for name in ("atlasgs-urban", "splatfacto"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(f'{{"{name}": {{"error": "{name} failed"}}}}')
+    out = tmp_path / "merged"
+    urban.merge([tmp_path / "atlasgs-urban" / "results.json", tmp_path / "gone" / "results.json",
+                 tmp_path / "splatfacto" / "results.json"], out)
+    assert json.loads((out / "results.json").read_text()) == {"atlasgs-urban": {"error": "atlasgs-urban failed"},
+                                                             "splatfacto": {"error": "splatfacto failed"}}
+    rows = (out / "table.md").read_text().splitlines()
+    assert len(rows) == 4 and rows[2].startswith("| atlasgs-urban | atlasgs-urban failed")
+    assert "gone/results.json: no results" in capsys.readouterr().out

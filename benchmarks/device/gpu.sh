@@ -37,7 +37,8 @@ usage: bash benchmarks/device/gpu.sh [--dry-run] SUBCOMMAND ARGS...
                                              of benchmarks/urban_benchmark.py one after another on an urban scene:
                                              trained, exported at the scene's scale, scored at the urban scale
                                              (25 cm), ground and facade directions; results.json and table.md.
-                                             Env: KEEP="METHOD..." (as for quality)
+                                             Env: KEEP="METHOD..." (as for quality), CONCURRENT=1 (the
+                                             methods all at once: contended times, about half the call)
   help                                       this text
 
 METHOD and VARIANTS are benchmarks/compare_methods.py names; SCENE a scene folder (e.g. .device/scenes/full);
@@ -291,14 +292,26 @@ cmd_one_call() {
 
 cmd_urban() {
   local scene=${1:?scene} steps=${2:-3000} limit=${3:-560}
+  local methods=${METHODS:-atlasgs-urban splatfacto atlasgs-urban-no-structure} m pids=""
   gpu_info
-  # shellcheck disable=SC2086
-  timeout "$(left "$limit")" python3 benchmarks/urban_benchmark.py --scene "$scene" --mode gpu --steps "$steps" \
-    --methods ${METHODS:-atlasgs-urban splatfacto atlasgs-urban-no-structure} --out /tmp/urban --runs /tmp/runs_urban \
-    > "$OUT/urban.log" 2>&1
-  errors_of /tmp/urban/*.log; tail -8 "$OUT/urban.log"
+  if [ -z "$CONCURRENT" ]; then
+    # shellcheck disable=SC2086
+    timeout "$(left "$limit")" python3 benchmarks/urban_benchmark.py --scene "$scene" --mode gpu --steps "$steps" \
+      --methods $methods --out /tmp/urban --runs /tmp/runs_urban > "$OUT/urban.log" 2>&1
+  else  # one process per method, all at once (contended times, valid scores), each into a folder of its own
+    for m in $methods; do
+      timeout "$(left "$limit")" python3 benchmarks/urban_benchmark.py --scene "$scene" --mode gpu --steps "$steps" \
+        --methods "$m" --out "/tmp/urban/$m" --runs /tmp/runs_urban > "$OUT/urban_$m.log" 2>&1 & pids="$pids $!"
+    done
+    # shellcheck disable=SC2086
+    wait $pids
+    # shellcheck disable=SC2086
+    python3 benchmarks/urban_benchmark.py --merge /tmp/urban/*/results.json --out /tmp/urban > "$OUT/urban.log" 2>&1
+  fi
+  errors_of /tmp/urban/*.log /tmp/urban/*/*.log; tail -8 "$OUT/urban.log"
   cp /tmp/urban/results.json /tmp/urban/table.md "$OUT/" 2>/dev/null
-  pack_compare_results urban_logs.tgz 'urban/*.log' 'urban/*.json' 'urban/*_mesh/*.json'
+  pack_compare_results urban_logs.tgz 'urban/*.log' 'urban/*.json' 'urban/*_mesh/*.json' 'urban/*/*.log' \
+    'urban/*/*.json' 'urban/*/*_mesh/*.json'
   # shellcheck disable=SC2086  # KEEP: as in `quality`
   [ -z "$KEEP" ] || python3 benchmarks/device/keep_checkpoints.py /tmp/runs_urban "$OUT/checkpoints.tgz" $KEEP
 }
