@@ -6,6 +6,7 @@ exclusion) and one evaluator (`atlasgs-eval-mesh` at the urban scale: 25 cm, 2M 
     python benchmarks/urban_benchmark.py --scene /tmp/urban_small --mode cpu --steps 600 --out OUT
     atlasgs-make-scene /tmp/urban_full --preset urban-full
     python benchmarks/urban_benchmark.py --scene /tmp/urban_full --mode gpu --steps 7000 --out OUT --methods atlasgs-urban
+    python benchmarks/urban_benchmark.py --merge RUN_A/results.json RUN_B/results.json --out OUT   # runs made at once
 
 --mode cpu: atlasgs-urban with the variant `cpu-city-block` (atlasgs_ns/presets/variants.json: the CPU settings
 and 600-step schedule of atlasgs-small, with 20 cm anchors and depth-prior seeds on 50 cm cells for a 48 m block),
