@@ -372,6 +372,10 @@ def test_structure_json_content_and_schema(tmp_path):
     found = sorted(d["azimuth_deg"] for d in s["wall_directions"])
     assert len(found) == len(geo.wall_directions_deg)
     assert abs(sum(d["support"] for d in s["wall_directions"]) - 1.0) < 0.02
+    # the fit record names the wall fit's settings, the direction refit's bands included
+    default = FitConfig()
+    assert (s["fit"]["direction_band"], s["fit"]["direction_trim"]) == (default.direction_band, default.direction_trim)
+    assert (s["fit"]["distance_m"], s["fit"]["consume_band"]) == (default.distance, default.consume_band)
     # floor outline: the room's outline (area of the polygon, up to the raster's half cell)
     poly = geo.floor_polygon
     area = 0.5 * abs(np.dot(poly[:, 0], np.roll(poly[:, 1], -1)) - np.dot(poly[:, 1], np.roll(poly[:, 0], -1)))
