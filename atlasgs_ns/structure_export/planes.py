@@ -275,9 +275,14 @@ def _ransac(points: np.ndarray, config: FitConfig, rng: np.random.Generator, see
     return fit.normal, fit.offset
 
 
+def _weighted_centroid(points: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Weighted mean [3] of points [N, 3] with weights [N]."""
+    return (weights[:, None] * points).sum(0) / weights.sum()
+
+
 def _weighted_plane(points: np.ndarray, weights: np.ndarray, like: np.ndarray) -> tuple[np.ndarray, float]:
     """Area-weighted total least-squares plane of points [N, 3], its normal on the side of `like`."""
-    centroid = (weights[:, None] * points).sum(0) / weights.sum()
+    centroid = _weighted_centroid(points, weights)
     normal = np.linalg.svd((points - centroid) * np.sqrt(weights)[:, None], full_matrices=False)[2][-1]
     if normal @ like < 0:
         normal = -normal
@@ -357,7 +362,7 @@ def _merge_layers(groups: List[np.ndarray], points: np.ndarray, weights: np.ndar
     merged: List[tuple] = []  # (segment, indices)
     for idx in sorted(groups, key=lambda i: -weights[i].sum()):
         seg = _segment(points[idx], weights[idx], g, inside)
-        centroid = (weights[idx, None] * points[idx]).sum(0) / weights[idx].sum()
+        centroid = _weighted_centroid(points[idx], weights[idx])
         for k, (wall, members) in enumerate(merged):
             t = points[idx] @ wall.along
             if (seg.normal @ wall.normal >= cos_merge and abs(centroid @ wall.normal + wall.offset) <= config.merge_distance
@@ -372,7 +377,7 @@ def _merge_layers(groups: List[np.ndarray], points: np.ndarray, weights: np.ndar
 
 def _segment(points: np.ndarray, weights: np.ndarray, g: np.ndarray, inside: Optional[np.ndarray]) -> WallSegment:
     """Least-squares plane (area-weighted) of one run of wall faces and its extent."""
-    centroid = (weights[:, None] * points).sum(0) / weights.sum()
+    centroid = _weighted_centroid(points, weights)
     normal, offset = _weighted_plane(points, weights, np.asarray(inside) - centroid if inside is not None else
                                      np.ones(3))
     return _wall_segment(points, weights, normal, offset, g)
@@ -393,6 +398,7 @@ def _wall_segment(points: np.ndarray, weights: np.ndarray, normal: np.ndarray, o
                        height_range=(float(h.min()), float(h.max())),
                        tilt_deg=float(math.degrees(math.asin(min(1.0, abs(normal @ g))))))
 
+
 def _refined_direction(seg: WallSegment, idx: np.ndarray, points: np.ndarray, weights: np.ndarray,
                        face_normals: np.ndarray, g: np.ndarray, cos_face: float, config: FitConfig) -> WallSegment:
     """`seg` (the least-squares plane of its members, indices `idx` into the wall cells points [N, 3], weights [N],
@@ -402,14 +408,13 @@ def _refined_direction(seg: WallSegment, idx: np.ndarray, points: np.ndarray, we
     if hi <= lo:
         return seg
     t = points @ seg.along
-    along_it = (t >= lo) & (t <= hi)
+    along_it = np.nonzero((t >= lo) & (t <= hi))[0]  # the bands below only look at these cells
+    cells, cell_weights, cell_normals = points[along_it], weights[along_it], face_normals[along_it]
     normal, offset = seg.normal, seg.offset
     for band in (config.direction_band, config.direction_trim, config.direction_trim):
-        near = (np.abs(points @ normal + offset) <= band * config.distance) & (np.abs(face_normals @ normal) >= cos_face)
-        slab = along_it & near
+        slab = (np.abs(cells @ normal + offset) <= band * config.distance) & (np.abs(cell_normals @ normal) >= cos_face)
         if slab.sum() < 3:
             return seg
-        normal, offset = _weighted_plane(points[slab], weights[slab], normal)
+        normal, offset = _weighted_plane(cells[slab], cell_weights[slab], normal)
     members, w = points[idx], weights[idx]
-    centroid = (w[:, None] * members).sum(0) / w.sum()
-    return _wall_segment(members, w, normal, -float(normal @ centroid), g)
+    return _wall_segment(members, w, normal, -float(normal @ _weighted_centroid(members, w)), g)
