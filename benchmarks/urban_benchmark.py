@@ -101,6 +101,11 @@ def merge(paths: list, out: Path) -> None:
         results.update(json.loads(path.read_text()))
     out.mkdir(parents=True, exist_ok=True)
     replace_atomically(out / "results.json", json.dumps(results, indent=2).encode("utf-8"))
+    write_table(results, out)
+
+
+def write_table(results: dict, out: Path) -> None:
+    """out/table.md of `results`, also printed."""
     text = table(results)
     replace_atomically(out / "table.md", (text + "\n").encode("utf-8"))
     print(text)
@@ -146,9 +151,7 @@ def main() -> None:
                                                      args.out / f"{name}.structure.json", env)
         results[name] = {"mode": args.mode, **result}
         replace_atomically(results_path, json.dumps(results, indent=2).encode("utf-8"))
-    text = table(results)
-    replace_atomically(args.out / "table.md", (text + "\n").encode("utf-8"))
-    print(text)
+    write_table(results, args.out)
 
 
 if __name__ == "__main__":

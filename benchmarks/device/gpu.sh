@@ -305,7 +305,6 @@ cmd_urban() {
     done
     # shellcheck disable=SC2086
     wait $pids
-    # shellcheck disable=SC2086
     python3 benchmarks/urban_benchmark.py --merge /tmp/urban/*/results.json --out /tmp/urban > "$OUT/urban.log" 2>&1
   fi
   errors_of /tmp/urban/*.log /tmp/urban/*/*.log; tail -8 "$OUT/urban.log"
