@@ -86,10 +86,10 @@ class FitConfig:
     its plane that face it, along its extent less `gap` at each end (the corners, where the neighbouring walls'
     cells lie), then twice to those within direction_trim x distance of the refitted plane; the offset stays the
     members'. The members are one inlier slice of a slab a few bands thick, which can cross it diagonally.
-    urban-small, 4 RANSAC seeds: 11.5 of 14 per-building facade directions within 2 deg against 9.25 (5 bands
-    and a 1.5 trim, 2 seeds: 10.5); 6 small-scene exports: the same direction counts, the rotated world's corner 3.68
-    and 2.14 deg against 7.31 and 2.87, mean wall offset error 2.43 against 2.75 cm. It can also land on one
-    of two sheets crossing at 3 deg (1.2 deg off where the layer merge alone gives 0.1). 0 = off."""
+    Exported with it: urban-small 13 of 14 per-building facade directions within 2 deg (10 without; refits over 4
+    RANSAC seeds 11.5 against 9.25, 5 bands and a 1.5 trim 10.5), six small-scene trainings 19 of 19 wall
+    directions (18), the mean wall offset error the same (2.56 against 2.55 cm). It can also land on one of two
+    sheets crossing at 3 deg (1.2 deg off where the layer merge alone gives 0.1). 0 = off."""
     direction_merge_deg: float = 3.0
     """Wall segments of one wall group whose azimuths lie within this of a wall direction's count towards it
     (structure.json 'wall_directions'); the rest start directions of their own."""
