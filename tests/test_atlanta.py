@@ -18,9 +18,9 @@ import torch
 
 from atlasgs_ns.atlanta import (
     PlaneEstimate, PlaneIndicators, PlaneInitConfig, PlaneInitWarning, estimate_planes, estimate_wall_directions,
-    fit_plane_ransac, indicator_structure_loss_3d, init_from_sfm, maybe_reinitialise, planes_to_normalised,
-    plane_offset_loss_2d, planes_to_original, structure_loss_2d, structure_loss_3d, vote_labels_from_observations,
-    wall_direction_loss,
+    fit_plane_ransac, footprint_weights, indicator_structure_loss_3d, init_from_sfm, maybe_reinitialise,
+    planes_to_normalised, plane_offset_loss_2d, planes_to_original, structure_loss_2d, structure_loss_3d,
+    vote_labels_from_observations, wall_direction_loss,
 )
 from atlasgs_ns.atlanta.frames import directions_to_original, points_to_normalised
 from atlasgs_ns.atlanta.ransac import open3d_available
@@ -489,6 +489,35 @@ def test_plane_offset_loss_2d_zero_on_the_rendered_plane_and_linear_off_it():
     assert float(off["floor_plane"]) == pytest.approx(0.7 * 0.04 * 20 / 40, rel=1e-6)  # 20 of 40 valid pixels
     with pytest.raises(ValueError, match=r"\[H, W, 4\]"):
         plane_offset_loss_2d(g, None, None, points, probs[..., :3], valid)
+
+
+def test_footprint_weights_grow_with_the_squared_distance_and_average_one():
+    camera_points = torch.zeros(1, 4, 3, dtype=torch.float64)
+    camera_points[0, :, 2] = torch.tensor([1.0, 1.0, 3.0, 5.0])
+    valid = torch.tensor([[True, True, True, False]])
+    w = footprint_weights(camera_points, valid)
+    assert w.shape == (1, 4)
+    assert torch.allclose(w, torch.tensor([[1.0, 1.0, 9.0, 0.0]], dtype=torch.float64) / (11.0 / 3.0))
+
+
+def test_area_weighted_ceiling_offset_follows_the_far_ceiling_that_covers_more_area():
+    """Five near ceiling pixels (1 m from the camera) at 2.50 m and three far ones (3 m) at 2.60 m: the far ones
+    cover 9x the area each, so the area-weighted L1 pulls an offset between the two up, the per-pixel one down."""
+    g = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    points = torch.zeros(1, 8, 3, dtype=torch.float64)
+    points[0, :5, 2], points[0, 5:, 2] = 2.50, 2.60
+    camera_points = torch.zeros(1, 8, 3, dtype=torch.float64)
+    camera_points[0, :5, 2], camera_points[0, 5:, 2] = 1.0, 3.0
+    probs = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64).expand(1, 8, 4)
+    valid = torch.ones(1, 8, dtype=torch.bool)
+    slopes = {}
+    for name, weights in (("pixel", None), ("area", footprint_weights(camera_points, valid))):
+        offset = torch.tensor(2.55, dtype=torch.float64, requires_grad=True)
+        plane_offset_loss_2d(g, None, offset, points, probs, valid, pixel_weights=weights)["total"].backward()
+        slopes[name] = float(offset.grad)
+    assert slopes["pixel"] > 0 > slopes["area"]
+    with pytest.raises(ValueError, match="pixel_weights"):
+        plane_offset_loss_2d(g, None, offset, points, probs, valid, pixel_weights=torch.ones(2, 2))
 
 
 @pytest.mark.parametrize("offsets_from", ["render", "surfels"])

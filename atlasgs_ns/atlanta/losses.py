@@ -119,16 +119,23 @@ def plane_offset_loss_2d(
     valid: Tensor,
     *,
     length_unit: float = 1.0,
+    pixel_weights: Optional[Float[Tensor, "H W"]] = None,
 ) -> Dict[str, Tensor]:
     """Plane terms of one image on its rendered surface: floor pixels p_f |d_f + n_g.x|, ceiling pixels
     p_c |d_c - n_g.x| (x: the pixel's rendered point, world frame), each a mean over the valid [H, W]
     pixels like structure_loss_2d. Pass points and gravity detached to let only the offsets learn from
-    it (the indicators then sit on the surface the model renders); None offsets leave their term out."""
+    it (the indicators then sit on the surface the model renders); None offsets leave their term out.
+    pixel_weights (detached) scale each pixel's term, e.g. `footprint_weights` so that every square metre of
+    floor counts alike instead of every pixel; the offsets then settle on the weighted median."""
     if points.ndim != 3 or points.shape[-1] != 3 or probs.shape != points.shape[:2] + (4,):
         raise ValueError(f"plane_offset_loss_2d: points {tuple(points.shape)} must be [H, W, 3] and probs "
                          f"{tuple(probs.shape)} [H, W, 4]")
+    if pixel_weights is not None and pixel_weights.shape != points.shape[:2]:
+        raise ValueError(f"plane_offset_loss_2d: pixel_weights {tuple(pixel_weights.shape)} must be [H, W]")
     p = probs.detach()
     label = p.argmax(-1)
+    if pixel_weights is not None:
+        p = p * pixel_weights.detach()[..., None]
     ok = valid.bool()
     count = ok.sum().clamp_min(1)
     heights = points @ gravity
@@ -136,6 +143,16 @@ def plane_offset_loss_2d(
     terms = _plane_terms(heights, p, label, ok, count, floor_offset, ceiling_offset, length_unit, zero)
     terms["total"] = sum(terms.values(), zero)
     return terms
+
+
+def footprint_weights(camera_points: Float[Tensor, "H W 3"], valid: Tensor) -> Float[Tensor, "H W"]:
+    """Per pixel, the squared distance of its rendered point from the camera, divided by its mean over the
+    `valid` [H, W] pixels (0 elsewhere): proportional to the surface area one pixel covers (up to the
+    obliquity, left out since it diverges at grazing angles)."""
+    squared = camera_points.detach().square().sum(-1)
+    ok = valid.bool()
+    mean = torch.where(ok, squared, torch.zeros_like(squared)).sum() / ok.sum().clamp_min(1)
+    return torch.where(ok, squared / mean.clamp_min(1e-12), torch.zeros_like(squared))
 
 
 def indicator_structure_loss_3d(

@@ -15,7 +15,7 @@ from torch import Tensor
 
 from atlasgs_ns.atlanta.frames import planes_to_original
 from atlasgs_ns.atlanta.init import PlaneInitConfig, init_from_sfm, maybe_reinitialise
-from atlasgs_ns.atlanta.losses import plane_offset_loss_2d, structure_loss_2d, structure_loss_3d
+from atlasgs_ns.atlanta.losses import footprint_weights, plane_offset_loss_2d, structure_loss_2d, structure_loss_3d
 from atlasgs_ns.atlanta.planes import PlaneIndicators
 from atlasgs_ns.atlanta.wall_directions import estimate_wall_directions, to_tensor, wall_direction_loss
 from atlasgs_ns.compiled import maybe_compiled
@@ -43,6 +43,13 @@ class StructureConfig:
     floor and 3 to 4 cm above the rendered ceiling on the small scene). "render" (beyond the paper): the
     offsets learn from the same plane terms on the training view's rendered surface (depth and gravity
     detached), and L_3D pulls the surfels onto them with the offsets detached."""
+    plane_offsets_weighting: Literal["area", "pixel"] = "area"
+    """With plane_offsets_from="render": "area" weights each pixel of a view by the floor / ceiling area it
+    covers (its squared distance from the camera), so the offsets settle on the area-weighted median height of
+    the rendered floor and ceiling, as a plane fitted to the mesh does; "pixel" counts pixels, which gives the
+    parts near the cameras most of the say. Small scene, model seed 1 (600 steps): the ceiling indicator -2.33 cm
+    ("pixel"; the rendered ceiling's pixel median -2.16, its footprint-weighted median -1.02) against -1.79 ("area");
+    rotated world -2.01 against -1.71."""
     wall_direction_weight: float = 0.0
     """Beyond the paper: pull wall surfels onto the estimated dominant wall directions (0 = off)."""
     init: PlaneInitConfig = field(default_factory=PlaneInitConfig)
@@ -144,8 +151,9 @@ class StructureTerms:
         probs = pixel_probs.detach()
         probs = probs / probs.sum(-1, keepdim=True).clamp_min(1e-6)
         valid = valid.reshape(depth.shape[:2]) & (depth.detach()[..., 0] > 0)
+        weights = footprint_weights(camera_points, valid) if self.config.plane_offsets_weighting == "area" else None
         return plane_offset_loss_2d(planes.gravity.detach(), *offsets, world_points, probs, valid,
-                                    length_unit=self.scale)["total"]
+                                    length_unit=self.scale, pixel_weights=weights)["total"]
 
     def loss_2d(self, world_to_camera_rotation: Tensor, depth_normals: Tensor, pixel_probs: Tensor,
                 compiled: bool = False) -> Optional[Tensor]:
