@@ -49,7 +49,7 @@ class StructureConfig:
     the rendered floor and ceiling, as a plane fitted to the mesh does; "pixel" counts pixels, which gives the
     parts near the cameras most of the say. Small scene, model seed 1 (600 steps): the ceiling indicator -2.33 cm
     ("pixel"; the rendered ceiling's pixel median -2.16, its footprint-weighted median -1.02) against -1.79 ("area");
-    rotated world -2.01 against -1.71."""
+    rotated world -2.01 against -1.71. atlasgs-urban keeps "pixel" (its preset gives the figures)."""
     wall_direction_weight: float = 0.0
     """Beyond the paper: pull wall surfels onto the estimated dominant wall directions (0 = off)."""
     init: PlaneInitConfig = field(default_factory=PlaneInitConfig)
