@@ -256,53 +256,6 @@ def test_a_segment_on_a_diagonal_slice_of_a_thick_wall_gets_the_wall_direction()
     assert _refined_direction(short, members, points, weights, normals, up, cos_face, config) is short
 
 
-def _street_with_a_crossing_wall(cross_deg: float = 16.0, thickness: float = 0.2) -> TriangleMesh:
-    """A 6 m facade x = 0 (y in [0, 6]) and, across a 6 m street, a 2 m wall of another building standing
-    `cross_deg` off it that crosses the facade's plane at y = 13 (a city block: a facade's plane runs on across the
-    street and cuts the walls of the buildings beyond)."""
-    facade = _wall_grid(relief=0.0, depth_noise=0.005, step=0.02, width=6.0)
-    other = _wall_grid(relief=0.0, depth_noise=thickness / 2, step=0.02, width=2.0, seed=1)
-    v = other.vertices.copy()
-    v[:, 1] += 12.0
-    v[:, 0] += math.tan(math.radians(cross_deg)) * (v[:, 1] - 13.0)
-    return concatenate_meshes([facade, TriangleMesh(v, other.faces, None, other.vertex_probs)])
-
-
-def test_a_plane_takes_no_slice_of_a_wall_across_the_street():
-    """The facade's plane crosses the far wall, 20 cm thick, 16 deg off (within the 30 deg facing test): its slice
-    there, a run of the facade's plane 12 m away, was a segment of its own on the far wall, 12 deg off it, and its
-    slab took the far wall's cells around it. One run per plane: the far wall is one segment in its own direction."""
-    up, inside = np.array([0.0, 0.0, 1.0]), np.array([3.0, 8.0, 1.2])
-    mesh = _street_with_a_crossing_wall()
-    far_normal = np.array([math.cos(math.radians(16.0)), -math.sin(math.radians(16.0)), 0.0])
-
-    def on_far_wall(segments):
-        return [s for s in segments if s.endpoints(0.0, up)[:, 1].mean() > 10.0]
-
-    found = fit_wall_segments(mesh, up, inside, FitConfig())
-    assert len(found) == 2 and len(on_far_wall(found)) == 1
-    far = on_far_wall(found)[0]
-    assert abs(far.normal @ far_normal) > math.cos(math.radians(0.5)) and far.length == pytest.approx(2.0, abs=0.1)
-    every_run = fit_wall_segments(mesh, up, inside, replace(FitConfig(), max_runs_per_plane=0, max_run_turn_deg=0.0))
-    assert len(on_far_wall(every_run)) == 2
-    assert min(abs(s.normal @ far_normal) for s in on_far_wall(every_run)) < math.cos(math.radians(5.0))
-
-
-def test_a_run_on_a_crossed_wall_turns_when_refined_alone():
-    """_run_turn_deg: the facade's plane refined on the far wall's cells alone turns by about their 16 deg; on the
-    facade's own cells it stays."""
-    from atlasgs_ns.structure_export.planes import _run_turn_deg, pool_faces
-
-    config = FitConfig()
-    cells = pool_faces(_street_with_a_crossing_wall(), config)
-    normal, cos_face = np.array([1.0, 0.0, 0.0]), math.cos(math.radians(config.max_face_angle_deg))
-    far = np.nonzero(cells.centroids[:, 1] > 12.0)[0]
-    near = np.nonzero(cells.centroids[:, 1] < 6.0)[0]
-    args = (cells.centroids, cells.areas, cells.normals, cos_face, config)
-    assert _run_turn_deg(far, normal, 0.0, *args) == pytest.approx(16.0, abs=2.0)
-    assert _run_turn_deg(near, normal, 0.0, *args) < 0.5
-
-
 @pytest.mark.parametrize("gap, segments", [(0.12, 1), (0.3, 2)])
 def test_a_small_parallel_sheet_near_a_wall_is_a_layer_of_it(gap, segments):
     """A 0.8 x 1 m sheet of wall faces `gap` in front of a 4 m wall (a TSDF's second sheet beside a thick wall:
@@ -422,8 +375,6 @@ def test_structure_json_content_and_schema(tmp_path):
     # the fit record names the wall fit's settings, the direction refit's bands included
     default = FitConfig()
     assert (s["fit"]["direction_band"], s["fit"]["direction_trim"]) == (default.direction_band, default.direction_trim)
-    assert (s["fit"]["max_runs_per_plane"], s["fit"]["max_run_turn_deg"]) == (default.max_runs_per_plane,
-                                                                            default.max_run_turn_deg)
     assert (s["fit"]["distance_m"], s["fit"]["consume_band"]) == (default.distance, default.consume_band)
     # floor outline: the room's outline (area of the polygon, up to the raster's half cell)
     poly = geo.floor_polygon

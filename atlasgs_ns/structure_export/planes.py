@@ -7,8 +7,7 @@ rough surface (the crumpled cut-corner wall of a 600-step small-scene run: about
 30 deg of the wall's normal). Cells stand for their centroids, weighted by area. Wall segments come
 from repeated robust plane fits (`atlanta.ransac.fit_plane_ransac`: open3d's `segment_plane` plus a
 least-squares refit) on the near-vertical wall faces; each plane's inliers are split into runs along the
-wall where they leave a gap, the heaviest run becomes a segment and the others go back to the pool, so two
-collinear walls become two segments, each from a fit of its own. A plane is n.p + d = 0, |n| = 1.
+wall where they leave a gap, so two collinear walls stay two segments. A plane is n.p + d = 0, |n| = 1.
 """
 
 from __future__ import annotations
@@ -81,20 +80,6 @@ class FitConfig:
     joining the slab to the fit: 8.3). It costs the walls' offsets a little: on 6 small-scene exports their mean
     error is 2.76 against 2.37 cm (the plane stays on its slice of the slab; moving it to the slab's middle gave
     2.60 indoors and worse on the city block). 1 takes the members only."""
-    max_runs_per_plane: int = 1
-    """Runs of one RANSAC plane taken as wall segments, heaviest first (0 = all); the others go back to the pool,
-    where a fit of their own finds them if they are walls. On a city block a facade's plane runs on across the
-    street and cuts the walls of the buildings beyond, and such a run was a segment in the facade's direction on
-    another building, its slab taking that wall's cells (urban-small: building 4's facade plane took 5.2 m^2 of
-    building 2's chamfer 20 m away, and the chamfer never got a segment). Refits of six small-scene exports come
-    out bit for bit the same: a room's collinear walls are found by fits of their own."""
-    max_run_turn_deg: float = 5.0
-    """A run whose stretch of the pool, refined alone as the RANSAC plane was (refine_band, facing), turns further
-    than this from the plane is a slice of another wall that the plane crosses, and goes back to the pool as well
-    (urban-small: 4 such runs turned 8 to 31 deg, the runs kept 0 to 3.2). With max_runs_per_plane, refits of
-    urban-small over RANSAC seeds 0 to 3: 12, 11, 13, 13 of 14 facade directions within 2 deg against 11, 11, 13,
-    12 before, and 15 to 16 segments against 19 to 21 (one run per plane alone: 12, 11, 13, 12 and 16 to 19
-    segments; the turn test alone: 12, 11, 11, 11). 0 = off."""
     direction_band: float = 3.0
     direction_trim: float = 1.0
     """Each segment's normal is refitted to its wall's slab: the wall cells within direction_band x distance of
@@ -352,25 +337,13 @@ def fit_wall_segments(mesh, gravity: np.ndarray, inside: Optional[np.ndarray] = 
         member_t = points[members] @ along
         slab = pool[(distance <= config.consume_band * config.distance) & facing]  # see FitConfig.consume_band
         slab_t = points[slab] @ along
-        pool_t = points[pool] @ along
-        taken = 0
-        for run in sorted(_runs(member_t, config.gap), key=lambda r: -weights[members[r]].sum()):
+        for run in _runs(member_t, config.gap):
             idx = members[run]
             if weights[idx].sum() < config.min_area or len(idx) < 3:
                 continue
-            if config.max_runs_per_plane and taken >= config.max_runs_per_plane:
-                free[idx] = True  # see FitConfig.max_runs_per_plane
-                continue
-            lo, hi = member_t[run].min(), member_t[run].max()
-            if config.max_run_turn_deg > 0 and _run_turn_deg(
-                    pool[(pool_t >= lo) & (pool_t <= hi)], normal, offset, points, weights, face_normals, cos_face,
-                    config) > config.max_run_turn_deg:
-                free[idx] = True  # see FitConfig.max_run_turn_deg
-                continue
             groups.append(idx)
-            taken += 1
             fruitless = 0
-            free[slab[(slab_t >= lo) & (slab_t <= hi)]] = False
+            free[slab[(slab_t >= member_t[run].min()) & (slab_t <= member_t[run].max())]] = False
     groups = _merge_layers(groups, points, weights, g, inside, config)
     segments = [_segment(points[idx], weights[idx], g, inside) for idx in groups]
     if config.direction_band > 0:  # see FitConfig.direction_band
@@ -378,20 +351,6 @@ def fit_wall_segments(mesh, gravity: np.ndarray, inside: Optional[np.ndarray] = 
                     for seg, idx in zip(segments, groups)]
     segments.sort(key=lambda s: -s.inlier_area)
     return segments
-
-
-def _run_turn_deg(cells: np.ndarray, normal: np.ndarray, offset: float, points: np.ndarray, weights: np.ndarray,
-                  face_normals: np.ndarray, cos_face: float, config: FitConfig) -> float:
-    """Angle (deg) by which the plane (normal, offset) turns when refined, as a RANSAC plane is, on `cells` alone
-    (indices into points [N, 3], weights [N], face_normals [N, 3]: one run's stretch of the pool)."""
-    turned = normal
-    for _ in range(config.refine_iterations):
-        band = cells[(np.abs(points[cells] @ turned + offset) <= config.refine_band * config.distance)
-                     & (np.abs(face_normals[cells] @ turned) >= cos_face)]
-        if len(band) < 3:
-            break
-        turned, offset = _weighted_plane(points[band], weights[band], turned)
-    return math.degrees(math.acos(min(1.0, abs(float(turned @ normal)))))
 
 
 def _merge_layers(groups: List[np.ndarray], points: np.ndarray, weights: np.ndarray, g: np.ndarray,

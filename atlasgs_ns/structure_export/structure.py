@@ -251,8 +251,7 @@ def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: F
         "fit": {"distance_m": config.distance, "cell_m": config.cell, "max_wall_tilt_deg": config.max_wall_tilt_deg,
                 "min_area_m2": config.min_area, "gap_m": config.gap, "consume_band": config.consume_band,
                 "merge_distance_m": config.merge_distance, "direction_band": config.direction_band,
-                "direction_trim": config.direction_trim, "max_runs_per_plane": config.max_runs_per_plane,
-                "max_run_turn_deg": config.max_run_turn_deg, "direction_merge_deg": config.direction_merge_deg,
+                "direction_trim": config.direction_trim, "direction_merge_deg": config.direction_merge_deg,
                 "group_link_m": config.group_link, "group_merge_deg": config.group_merge_deg},
     }
 
