@@ -10,6 +10,11 @@ A variant is `default` or comma-separated FitConfig fields (`consume_band=3,refi
 export's voxel scaling (FitConfig.for_voxel). Camera centres (which side of a wall is inside) are those of the
 scene's COLMAP model (sparse/0). Counted: the true wall directions recovered within 2 deg (one-to-one) and, on scenes
 whose ground truth names buildings, the per-building facade directions within 2 deg.
+
+Export with `--snap-to-planes False` to compare fits: a snapped mesh_semantic.ply has its walls moved onto the
+planes of the fit that exported it, thinner than the mesh an export fits, and favours fits that find the same
+planes (urban-small, 2026-12-18: a fit refitted a snapped PLY to 12.25 of 14 facades over four seeds, and its own
+export of the same training got 9). Such exports are flagged in the output.
 """
 
 from __future__ import annotations
@@ -88,6 +93,10 @@ def main() -> None:
     variants = args.variant or ["default"]
     settings = {v: parse_variant(v) for v in variants}
     rows: List[dict] = []
+    for export_dir, _ in args.export:
+        if "snapping" in json.loads((Path(export_dir) / "structure.json").read_text()):
+            print(f"note: {export_dir} was exported with --snap-to-planes: its refits favour the planes it was "
+                  "snapped to (see this script's docstring)")
     for export_dir, scene in args.export:
         for variant in variants:
             for seed in args.seeds:
