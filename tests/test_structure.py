@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -735,3 +736,47 @@ def test_models_without_plane_indicators_export_plain_meshes():
 
     splatfacto_like = SimpleNamespace(model=SimpleNamespace(), datamanager=None)
     assert learned_planes(splatfacto_like) is None
+
+
+def _eval_result(ceiling_m: float, direction_errors: list, mesh_floor_pct: float) -> dict:
+    """An atlasgs-eval-structure result with the fields benchmarks/structure_table.py reads."""
+    labels = {"other": 99.0, "wall": 99.5, "floor": mesh_floor_pct, "ceiling": 99.2}
+    pseudo = {"other": 98.0, "wall": 99.0, "floor": 98.5, "ceiling": 99.0}
+    return {
+        "gravity_error_deg": 0.2, "floor_height_error_m": -0.003, "floor_mesh_fit_height_error_m": 0.001,
+        "ceiling_height_error_m": ceiling_m, "ceiling_mesh_fit_height_error_m": None,
+        "wall_directions": [{"error_deg": e} for e in direction_errors],
+        "wall_direction_error_deg": {"recovered": sum(e <= 2.0 for e in direction_errors),
+                                     "seen": len(direction_errors)},
+        "wall_segment_error": {"matched": 5, "true": 5, "exported": 6, "mean_abs_offset_m": 0.021,
+                               "max_abs_offset_m": 0.035},
+        "labels_in_views": {"mesh_labels_on_surface_pct": labels, "pseudo_labels_on_surface_pct": pseudo,
+                            "mesh_labels_pct": {"other": 95.0}, "pseudo_labels_pct": {"other": 96.0}},
+    }
+
+
+def test_structure_table_bolds_the_misses(tmp_path):
+    """benchmarks/structure_table.py: one column per result, the cells past the done criteria's targets in bold."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import structure_table
+
+    met = _eval_result(ceiling_m=-0.0179, direction_errors=[1.54, 0.12], mesh_floor_pct=98.6)
+    missed = _eval_result(ceiling_m=-0.0233, direction_errors=[0.57, 2.5], mesh_floor_pct=98.2)
+    table = structure_table.markdown(["a", "b"], [met, missed]).splitlines()
+    assert table[0] == "| metric (target) | a | b |" and len(table) == 2 + 10
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in table[2:]]
+    rows = {row[0]: row[1:] for row in cells}
+    ceiling = rows["ceiling height error, learned indicators (< 2 cm); mesh's plane"]
+    assert ceiling == ["-1.79 cm; -", "**-2.33 cm**; -"]
+    assert rows["wall directions recovered (< 2 deg); errors"] == ["2 / 2; 1.54, 0.12", "**1 / 2**; 0.57, **2.50**"]
+    assert rows["floor labels on the surface: mesh / pseudo (%)"] == ["98.60 / 98.50", "**98.20 / 98.50**"]
+    assert rows["wall segments matched (exported); offset errors (cm)"][0] == "5 / 5 (6); mean 2.1, max 3.5"
+    assert rows["other labels, all covered pixels: mesh / pseudo (%)"][0] == "**95.00 / 96.00**"
+
+
+def test_structure_table_names_a_missing_file(tmp_path, capsys):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import structure_table
+
+    assert structure_table.main([f"x={tmp_path / 'none.json'}"]) == 2
+    assert "none.json: no such file" in capsys.readouterr().err
