@@ -287,13 +287,45 @@ def test_wall_directions_keep_close_buildings_apart_and_parallel_walls_together(
         return WallSegment(normal=np.array([math.cos(a), math.sin(a), 0.0]), offset=0.0, inlier_area=area, rms=0.0,
                            num_cells=1)
 
-    records = wall_directions_record([wall(10.0, 3.0), wall(190.8, 1.0), wall(15.0, 2.0), wall(100.0, 1.0)], up)
+    records = wall_directions_record([wall(10.0, 3.0), wall(190.8, 1.0), wall(15.0, 2.0), wall(100.0, 1.0)], up,
+                                     square_deg=0.0)
     azimuths = [r["azimuth_deg"] for r in records]
     assert len(records) == 3 and [r["segments"] for r in records] == [2, 1, 1]
     assert azimuths[0] == pytest.approx(10.2, abs=0.05)  # (3 x 10 + 1 x 10.8) / 4
     assert sorted(azimuths[1:]) == pytest.approx([15.0, 100.0], abs=1e-6)
     assert sum(r["support"] for r in records) == pytest.approx(1.0)
     assert len(wall_directions_record([wall(10.0, 1.0), wall(15.0, 1.0)], up, merge_deg=6.0)) == 1
+
+
+def test_weak_wall_direction_is_squared_to_a_stronger_one_of_its_group():
+    """A 2 m^2 side fitted 4 deg off square to a 40 m^2 facade of its building is set square to it; a chamfer 39 deg
+    off square, a side with a quarter-or-more of the facade's area, and a weak side of another building keep their
+    own azimuths; square_deg = 0 keeps every azimuth."""
+    from atlasgs_ns.structure_export.planes import WallSegment
+    from atlasgs_ns.structure_export.structure import wall_directions_record
+
+    up = np.array([0.0, 0.0, 1.0])
+
+    def wall(azimuth_deg: float, area: float) -> WallSegment:
+        a = math.radians(azimuth_deg)
+        return WallSegment(normal=np.array([math.cos(a), math.sin(a), 0.0]), offset=0.0, inlier_area=area, rms=0.0,
+                           num_cells=1)
+
+    def by_fit(records):
+        return {round(r["fitted_azimuth_deg"], 6): r for r in records}
+
+    segments = [wall(30.0, 40.0), wall(124.0, 2.0), wall(81.0, 3.0), wall(50.0, 1.5), wall(144.0, 1.0)]
+    groups = np.array([0, 0, 0, 1, 1])
+    found = by_fit(wall_directions_record(segments, up, 3.0, groups, 1.0, square_deg=10.0, square_support=4.0))
+    assert found[124.0]["azimuth_deg"] == pytest.approx(120.0) and found[124.0]["squared"]
+    assert found[81.0]["azimuth_deg"] == pytest.approx(81.0) and not found[81.0]["squared"]  # the chamfer
+    assert found[144.0]["azimuth_deg"] == pytest.approx(144.0)  # its group's other wall is not 4x stronger
+    assert found[30.0]["azimuth_deg"] == pytest.approx(30.0) and not found[30.0]["squared"]
+    close = by_fit(wall_directions_record([wall(30.0, 40.0), wall(124.0, 12.0)], up, square_deg=10.0,
+                                          square_support=4.0))
+    assert close[124.0]["azimuth_deg"] == pytest.approx(124.0)  # 12 m^2: not 4x weaker, keeps its own
+    off = wall_directions_record(segments, up, 3.0, groups, 1.0, square_deg=0.0)
+    assert sorted(r["azimuth_deg"] for r in off) == pytest.approx([30.0, 50.0, 81.0, 124.0, 144.0])
 
 
 def _floor_wall(a: tuple, b: tuple, area: float = 1.0):
@@ -377,6 +409,8 @@ def test_structure_json_content_and_schema(tmp_path):
     default = FitConfig()
     assert (s["fit"]["direction_band"], s["fit"]["direction_trim"]) == (default.direction_band, default.direction_trim)
     assert (s["fit"]["distance_m"], s["fit"]["consume_band"]) == (default.distance, default.consume_band)
+    assert (s["fit"]["square_deg"], s["fit"]["square_support"]) == (default.square_deg, default.square_support)
+    assert all(isinstance(d["squared"], bool) and 0.0 <= d["fitted_azimuth_deg"] < 180.0 for d in s["wall_directions"])
     # floor outline: the room's outline (area of the polygon, up to the raster's half cell)
     poly = geo.floor_polygon
     area = 0.5 * abs(np.dot(poly[:, 0], np.roll(poly[:, 1], -1)) - np.dot(poly[:, 1], np.roll(poly[:, 0], -1)))
@@ -780,3 +814,4 @@ def test_structure_table_names_a_missing_file(tmp_path, capsys):
 
     assert structure_table.main([f"x={tmp_path / 'none.json'}"]) == 2
     assert "none.json: no such file" in capsys.readouterr().err
+

@@ -99,6 +99,15 @@ class FitConfig:
     group_merge_deg: float = 1.0
     """Directions of different wall groups within this of each other are one direction (the buildings of a
     street grid); further apart they stay two (urban-small: two pairs of buildings 1.8 deg apart)."""
+    square_deg: float = 10.0
+    """A wall direction within this of square to a direction of its own wall group with square_support times its
+    support or more is set square to it: a building's or room's walls mostly meet at right angles, and a side seen
+    end-on or through a few metres of mesh takes its direction from the well-seen side it meets (urban-small: the
+    side of building 0 seen end-on, 3.2 m^2 of mesh, 4.08 -> 1.35 deg off). Chamfers (39 deg and more off square)
+    and cut corners keep their own. 0 = off."""
+    square_support: float = 4.0
+    """How much more support the direction a weak one is squared to needs (at 2, urban-small's building 4 squared
+    its well-fitted 15.7 m^2 side to a 32.1 m^2 slab fitted 5.3 deg off)."""
     seed: int = 0
 
     def for_voxel(self, voxel: float) -> "FitConfig":

@@ -23,7 +23,7 @@ from atlasgs_ns.structure_export.planes import (CEILING, FLOOR, FitConfig, Fitte
                                                 pool_faces)
 
 FORMAT = "atlasgs-structure"
-VERSION = 3  # 2: num_faces -> num_cells (the fits run on pooled cells), wall_directions[].segments;
+VERSION = 4  # 2: num_faces -> num_cells (the fits run on pooled cells), wall_directions[].segments;
 # 3: wall groups (wall_segments[].group, wall_directions[].groups and .segment_indices), directions merged
 # per group, direction_index the direction a segment belongs to
 CONVENTION = ("planes n.p + d = 0 (|n| = 1); floor d_f + up.p = 0 and ceiling d_c - up.p = 0, so the floor lies at "
@@ -153,16 +153,36 @@ def _merge_azimuths(order: Sequence[int], azimuths: np.ndarray, areas: np.ndarra
     return clusters
 
 
+def _squared_to_stronger(azimuths: Float[np.ndarray, "d"], areas: Float[np.ndarray, "d"],
+                         groups: Sequence[int], square_deg: float, square_support: float) -> Float[np.ndarray, "d"]:
+    """[D] azimuths of per-group wall directions, each one within square_deg of square to a direction of its own
+    group with at least square_support times its area set square to the strongest such direction."""
+    out = np.array(azimuths, dtype=np.float64)
+    if square_deg <= 0:
+        return out
+    for k in range(len(azimuths)):
+        partners = [j for j in range(len(azimuths)) if j != k and groups[j] == groups[k]
+                    and areas[j] >= square_support * areas[k]
+                    and abs(axial_difference_deg(azimuths[k], azimuths[j] + 90.0)) <= square_deg]
+        if partners:
+            out[k] = (azimuths[max(partners, key=lambda j: areas[j])] + 90.0) % 180.0
+    return out
+
+
 def wall_directions_record(segments: Sequence[WallSegment], gravity: np.ndarray,
                            merge_deg: float = FitConfig.direction_merge_deg, groups: Optional[np.ndarray] = None,
-                           group_merge_deg: float = FitConfig.group_merge_deg) -> List[dict]:
+                           group_merge_deg: float = FitConfig.group_merge_deg,
+                           square_deg: float = FitConfig.square_deg,
+                           square_support: float = FitConfig.square_support) -> List[dict]:
     """Wall directions of the fitted wall segments, largest support first. Within each wall group (`groups`
     [S], e.g. `wall_groups`; None: one group) each segment, largest first, joins the nearest direction within
     merge_deg of its azimuth (whose azimuth becomes the area-weighted circular mean of its members) or starts a
     new one: a room's parallel walls share a direction. The directions of different groups then join only
-    within group_merge_deg: buildings a degree or two apart keep their own. support: share of the segments'
-    inlier area; support_area_m2: that area; segment_indices: its members (indices into `segments`); groups:
-    the wall groups it spans."""
+    within group_merge_deg: buildings a degree or two apart keep their own. Before that, a weak direction within
+    square_deg of square to one of its group with square_support times its area is set square to it (squared:
+    True; fitted_azimuth_deg keeps its members' own). support: share of the segments' inlier area;
+    support_area_m2: that area; segment_indices: its members (indices into `segments`); groups: the wall groups
+    it spans."""
     if not segments:
         return []
     g = np.asarray(gravity, dtype=np.float64)
@@ -174,19 +194,27 @@ def wall_directions_record(segments: Sequence[WallSegment], gravity: np.ndarray,
     per_group = [members for group in np.unique(groups)
                  for members in _merge_azimuths([i for i in by_area if groups[i] == group], azimuths, areas, merge_deg)]
     direction_areas = np.array([areas[m].sum() for m in per_group])
-    direction_azimuths = np.array([axial_mean_deg(azimuths[m], areas[m]) for m in per_group])
+    fitted_azimuths = np.array([axial_mean_deg(azimuths[m], areas[m]) for m in per_group])
+    direction_azimuths = _squared_to_stronger(fitted_azimuths, direction_areas, [int(groups[m[0]]) for m in per_group],
+                                              square_deg, square_support)
+    squared = np.abs(axial_difference_deg(direction_azimuths, fitted_azimuths)) > 1e-9
+    used = azimuths.copy()  # a squared direction's members count at its azimuth
+    for k in np.nonzero(squared)[0]:
+        used[per_group[k]] = direction_azimuths[k]
     joined = _merge_azimuths(sorted(range(len(per_group)), key=lambda k: -direction_areas[k]), direction_azimuths,
                              direction_areas, group_merge_deg)
     total = float(areas.sum())
     records = []
     for cluster in joined:
         members = np.concatenate([per_group[k] for k in cluster])
-        azimuth = axial_mean_deg(azimuths[members], areas[members])
+        azimuth = axial_mean_deg(used[members], areas[members])
         area = float(areas[members].sum())
         records.append({"azimuth_deg": azimuth, "normal": directions_from_angles_deg(np.array([azimuth]), basis)[0].tolist(),
                         "support": area / total, "support_area_m2": area, "segments": len(members),
                         "segment_indices": sorted(int(i) for i in members),
-                        "groups": sorted({int(groups[i]) for i in members})})
+                        "groups": sorted({int(groups[i]) for i in members}),
+                        "squared": bool(squared[cluster].any()),
+                        "fitted_azimuth_deg": axial_mean_deg(azimuths[members], areas[members])})
     return sorted(records, key=lambda r: -r["support_area_m2"])
 
 
@@ -213,7 +241,8 @@ def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: F
     ceiling_height = None if planes.ceiling_offset is None else float(planes.ceiling_offset)
     base = floor_height if floor_height is not None else 0.0
     groups = wall_groups(segments, g, config.group_link)
-    directions = wall_directions_record(segments, g, config.direction_merge_deg, groups, config.group_merge_deg)
+    directions = wall_directions_record(segments, g, config.direction_merge_deg, groups, config.group_merge_deg,
+                                        config.square_deg, config.square_support)
     walls = []
     direction_of = {k: d for d, record in enumerate(directions) for k in record["segment_indices"]}
     for k, (seg, group) in enumerate(zip(segments, groups)):
@@ -252,7 +281,8 @@ def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: F
                 "min_area_m2": config.min_area, "gap_m": config.gap, "consume_band": config.consume_band,
                 "merge_distance_m": config.merge_distance, "direction_band": config.direction_band,
                 "direction_trim": config.direction_trim, "direction_merge_deg": config.direction_merge_deg,
-                "group_link_m": config.group_link, "group_merge_deg": config.group_merge_deg},
+                "group_link_m": config.group_link, "group_merge_deg": config.group_merge_deg,
+                "square_deg": config.square_deg, "square_support": config.square_support},
     }
 
 
