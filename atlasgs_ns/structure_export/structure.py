@@ -26,6 +26,7 @@ FORMAT = "atlasgs-structure"
 VERSION = 4  # 2: num_faces -> num_cells (the fits run on pooled cells), wall_directions[].segments;
 # 3: wall groups (wall_segments[].group, wall_directions[].groups and .segment_indices), directions merged
 # per group, direction_index the direction a segment belongs to
+# 4: wall_directions[].squared and .fitted_azimuth_deg (a weak direction set square to a stronger one of its group)
 CONVENTION = ("planes n.p + d = 0 (|n| = 1); floor d_f + up.p = 0 and ceiling d_c - up.p = 0, so the floor lies at "
               "height -d_f and the ceiling at d_c along up; plan coordinates (x, y) of a point p are "
               "((p - origin).x_axis, (p - origin).y_axis); azimuths are angles of horizontal wall normals from "
