@@ -180,8 +180,9 @@ def wall_directions_record(segments: Sequence[WallSegment], gravity: np.ndarray,
     merge_deg of its azimuth (whose azimuth becomes the area-weighted circular mean of its members) or starts a
     new one: a room's parallel walls share a direction. The directions of different groups then join only
     within group_merge_deg: buildings a degree or two apart keep their own. Before that, a weak direction within
-    square_deg of square to one of its group with square_support times its area is set square to it (squared:
-    True; fitted_azimuth_deg keeps its members' own). support: share of the segments' inlier area;
+    square_deg of square to one of its group with square_support times its area is set square to it, and may
+    then join that group's other direction (squared: True where any member was squared; fitted_azimuth_deg: the
+    members' own area-weighted azimuth). support: share of the segments' inlier area;
     support_area_m2: that area; segment_indices: its members (indices into `segments`); groups: the wall groups
     it spans."""
     if not segments:
