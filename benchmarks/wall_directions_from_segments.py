@@ -53,19 +53,19 @@ def recomputed(structure: dict, settings: dict) -> dict:
 
 def score(structure: dict, scene: Path) -> dict:
     """Directions recovered within 2 deg (one-to-one) and, with buildings, facade directions within 2 deg."""
-    from atlasgs_ns.eval.eval_structure import (DIRECTION_TOLERANCE_DEG, direction_errors_deg, facade_directions,
+    from atlasgs_ns.eval.eval_structure import (direction_errors_deg, facade_directions, facade_summary,
                                                 match_walls, recovered_directions)
     from atlasgs_ns.eval.structure_truth import read_structure_truth
 
     truth = read_structure_truth(scene)
     pred = np.asarray([d["normal"] for d in structure["wall_directions"]], dtype=np.float64).reshape(-1, 3)
-    recovered = recovered_directions(direction_errors_deg(pred, truth.wall_normals, truth.gravity))
-    out = {"directions": sum(e is not None and e <= DIRECTION_TOLERANCE_DEG for e in recovered),
-           "true": len(recovered), "errors": [None if e is None else round(e, 2) for e in recovered]}
+    recovered = recovered_directions(direction_errors_deg(pred, truth.wall_normals, truth.gravity))  # None: missed
+    out = {"directions": sum(e is not None for e in recovered), "true": len(recovered),
+           "errors": [None if e is None else round(e, 2) for e in recovered]}
     if any(w.group is not None for w in truth.walls):
         units = facade_directions(truth, match_walls(structure, truth), None)
-        out["facades"] = sum(u["error_deg"] is not None and u["error_deg"] <= DIRECTION_TOLERANCE_DEG for u in units)
-        out["facade_units"] = len(units)
+        summary = facade_summary(units)
+        out["facades"], out["facade_units"] = summary["recovered"], summary["true"]
         out["errors"] = [None if u["error_deg"] is None else round(u["error_deg"], 2) for u in units]
     return out
 
