@@ -404,6 +404,56 @@ def test_model_images_must_exist_and_match_camera_size(tiny_scene):
     assert any(str(tiny_scene / "images/img_002.png") in m and "camera 1" in m and "24x32" in m for m in messages)
 
 
+@pytest.fixture
+def without_pycolmap(monkeypatch):
+    """The GPU machine has nerfstudio but no pycolmap: importing it fails there."""
+    monkeypatch.setitem(__import__("sys").modules, "pycolmap", None)
+
+
+def test_model_checks_without_pycolmap_match_pycolmaps(make_tiny_scene, monkeypatch):
+    scene = make_tiny_scene()
+    rec = contract.read_sparse_model(scene / "sparse/0")
+    monkeypatch.setitem(__import__("sys").modules, "pycolmap", None)
+    summary = contract.read_sparse_model(scene / "sparse/0")
+    assert isinstance(summary, contract.SparseModelSummary)
+    assert {i: (im.name, im.camera_id) for i, im in summary.images.items()} == {
+        i: (im.name, im.camera_id) for i, im in rec.images.items()}
+    assert {i: (c.model_name, c.width, c.height) for i, c in summary.cameras.items()} == {
+        i: (c.model_name, c.width, c.height) for i, c in rec.cameras.items()}
+    contract.check_scene_files(scene)  # the check training runs passes on a good scene
+
+    save_png(scene / "images/img_002.png", np.zeros((24, 30, 3), np.uint8))
+    messages = [str(p) for p in contract.validate_scene(scene, decode=False).problems]
+    assert any(str(scene / "images/img_002.png") in m and "camera 1" in m and "24x32" in m for m in messages)
+
+
+def test_bad_models_are_the_same_errors_without_pycolmap(make_tiny_scene, without_pycolmap):
+    scene = make_tiny_scene()
+    path = scene / "sparse/0/cameras.bin"
+    original = path.read_bytes()
+    path.write_bytes(original[: len(original) - 1])
+    with raises_naming(path, "truncated or corrupt COLMAP binary"):
+        contract.read_sparse_model(scene / "sparse/0")
+    path.write_bytes(original + b"\0\0\0")
+    with raises_naming(path, "3 unexpected bytes"):
+        contract.read_sparse_model(scene / "sparse/0")
+
+    scene = make_tiny_scene(text_model=True)
+    points = scene / "sparse/0/points3D.txt"
+    points.write_text("".join(points.read_text().splitlines(keepends=True)[:-10]))
+    with raises_naming(points, "inconsistent with images.txt", "truncated file?"):
+        contract.read_sparse_model(scene / "sparse/0")
+
+    scene = make_tiny_scene(text_model=True)
+    cameras = scene / "sparse/0/cameras.txt"
+    cameras.write_text(cameras.read_text().replace("PINHOLE 32 24 16 16 16 12", "OPENCV 32 24 16 16 16 12 0.1 0 0 0"))
+    with raises_naming(cameras, "camera 1 has model OPENCV", "image_undistorter"):
+        contract.read_sparse_model(scene / "sparse/0")
+    cameras.write_text(cameras.read_text().replace("OPENCV 32 24", "OPENCV 32 x24"))
+    with raises_naming(scene / "sparse/0", "cannot read the COLMAP txt model"):
+        contract.read_sparse_model(scene / "sparse/0")
+
+
 # ----------------------------------------------------------------------------------------------
 # Folder structure
 # ----------------------------------------------------------------------------------------------

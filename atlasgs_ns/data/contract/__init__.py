@@ -27,7 +27,7 @@ from atlasgs_ns.data.contract.map_readers import (
 from atlasgs_ns.data.contract.scene_json import SceneMeta, read_scene_json
 from atlasgs_ns.data.contract.scene_kind import SceneKind, resolve_scene_kind
 from atlasgs_ns.data.contract.sparse_model import (
-    check_model_against_images, find_sparse_dir, read_sparse_model, sparse_model_format)
+    SparseModelSummary, check_model_against_images, find_sparse_dir, read_sparse_model, sparse_model_format)
 from atlasgs_ns.data.contract.validation import (
     SceneInventory, ValidationReport, check_scene_files, scan_scene, validate_scene)
 
@@ -39,6 +39,6 @@ __all__ = [
     "SceneDataError", "SceneDataWarning", "image_size", "peek_map_hw", "read_image", "list_images", "list_map_files",
     "missing_folder_message", "warn_missing_folder", "MAP_READERS", "check_map_header", "encode_normal_png",
     "read_depth_prior", "read_normal_prior", "read_semantics", "SceneMeta", "read_scene_json", "SceneKind",
-    "resolve_scene_kind", "check_model_against_images", "find_sparse_dir", "read_sparse_model",
+    "resolve_scene_kind", "SparseModelSummary", "check_model_against_images", "find_sparse_dir", "read_sparse_model",
     "sparse_model_format", "SceneInventory", "ValidationReport", "check_scene_files", "scan_scene", "validate_scene",
 ]

@@ -1,5 +1,6 @@
 """Bounds-checked walk over the records of COLMAP .bin files, so that a truncated model is an error naming
-the file instead of a crash inside pycolmap. pycolmap is imported lazily (for the camera models' sizes)."""
+the file instead of a crash inside pycolmap. pycolmap is imported lazily (for the camera models' sizes;
+nerfstudio's table where pycolmap is not installed)."""
 
 from __future__ import annotations
 
@@ -49,8 +50,14 @@ class _BinaryCursor:
 
 
 def _camera_num_params(model_id: int, path: Path) -> int:
-    import pycolmap
+    try:
+        import pycolmap
+    except ImportError:  # nerfstudio's table knows the classic models (ids 0-10)
+        from nerfstudio.data.utils.colmap_parsing_utils import CAMERA_MODEL_IDS
 
+        if model_id not in CAMERA_MODEL_IDS:
+            raise SceneDataError(path, f"corrupt COLMAP binary: unknown camera model id {model_id}") from None
+        return CAMERA_MODEL_IDS[model_id].num_params
     try:
         camera = pycolmap.Camera.create_from_model_id(0, pycolmap.CameraModelId(model_id), 1.0, 1, 1)
     except (ValueError, TypeError):
