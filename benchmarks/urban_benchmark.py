@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -45,18 +46,20 @@ STRUCTURE_FLAGS = {"no-2d": ["--pipeline.model.structure.use-2d", "False"],
                    "no-structure": ["--pipeline.model.structure.enabled", "False"]}
 
 
-def ns_train_args(name: str, mode: str, scene: Path, steps: int, output_dir: Path) -> list:
-    """ns-train arguments of benchmark method `name` in `mode` ('cpu' or 'gpu'). On the CPU the ablations are the
-    cpu-city-block variant plus the ablation's flag (one variant per run)."""
+def ns_train_args(name: str, mode: str, scene: Path, steps: int, output_dir: Path, extra: list = ()) -> list:
+    """ns-train arguments of benchmark method `name` in `mode` ('cpu' or 'gpu'), `extra` ns-train arguments
+    appended (before splatfacto's dataparser). On the CPU the ablations are the cpu-city-block variant plus the
+    ablation's flag (one variant per run)."""
     method, variant = METHODS[name]
     common = ["--data", str(scene), "--max-num-iterations", str(steps), "--output-dir", str(output_dir),
               "--experiment-name", name, *NO_EVAL]
     device = ["--machine.device-type", "cpu"] if mode == "cpu" else []
     if method == "splatfacto":
-        return [method, *common, *device, "atlasgs-data"]
+        return [method, *common, *device, *extra, "atlasgs-data"]
     if mode == "cpu":
-        return [method, "--variant", CPU_VARIANT, *common, *device, *CPU_LR, *STRUCTURE_FLAGS.get(variant, [])]
-    return [method, *(["--variant", variant] if variant else []), *common]
+        return [method, "--variant", CPU_VARIANT, *common, *device, *CPU_LR, *STRUCTURE_FLAGS.get(variant, []),
+                *extra]
+    return [method, *(["--variant", variant] if variant else []), *common, *extra]
 
 
 def structure_accuracy(config: Path, scene: Path, mesh: Path, out: Path, env: dict) -> dict:
@@ -119,6 +122,8 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--runs", type=Path, default=Path("/tmp/runs_urban"))
+    ap.add_argument("--train-args", default="", help="extra ns-train arguments for every method, e.g. "
+                    "'--pipeline.model.losses.depth 0'")
     ap.add_argument("--reuse-training", action="store_true",
                     help="keep an existing OUT/NAME.train.json (finished training): export and evaluate only")
     ap.add_argument("--merge", type=Path, nargs="+",
@@ -142,7 +147,8 @@ def main() -> None:
     env = dict(os.environ)
     backend = "open3d" if args.mode == "cpu" else "torch"
     for name in args.methods:
-        train_args = ns_train_args(name, args.mode, args.scene, args.steps, args.runs / name)
+        train_args = ns_train_args(name, args.mode, args.scene, args.steps, args.runs / name,
+                                   shlex.split(args.train_args))
         result = train_export_evaluate(name, train_args, args.scene, args.out, None, backend=backend, env=env,
                                        reuse_training=args.reuse_training)
         if "output_dir" in result and METHODS[name][0] != "splatfacto":

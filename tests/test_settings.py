@@ -168,6 +168,18 @@ def test_benchmarks_train_the_shared_variants(tmp_path):
     assert args[args.index("--max-num-iterations") + 1] == "3000"
 
 
+def test_urban_benchmark_extra_train_args_reach_every_method_before_the_dataparser(tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import urban_benchmark
+
+    extra = ["--pipeline.model.losses.depth", "0"]
+    cpu = urban_benchmark.ns_train_args("atlasgs-urban-no-2d", "cpu", tmp_path, 600, tmp_path / "runs", extra)
+    assert cpu[-4:] == ["--pipeline.model.structure.use-2d", "False", *extra]
+    splat = urban_benchmark.ns_train_args("splatfacto", "gpu", tmp_path, 3000, tmp_path / "runs", extra)
+    assert splat[-3:] == [*extra, "atlasgs-data"]  # after the dataparser they would be its arguments
+    assert urban_benchmark.ns_train_args("atlasgs-urban", "gpu", tmp_path, 3000, tmp_path / "runs")[-1] != "0"
+
+
 def test_run_configs_from_before_the_refactor_still_load():
     """tests/run_config_before_issue19.yml: the atlasgs config.yml as ns-train wrote it at commit 195ac6a
     (flat rasterizer_backend / semantic_pass / compile_surfel_math, anchor_growth.GrowthConfig, losses.compile)."""
