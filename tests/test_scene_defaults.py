@@ -11,7 +11,6 @@ from atlasgs_ns.export.scene_defaults import (
     default_voxel_size,
     exclude_outside_box,
     input_scene_box,
-    pixel_footprint,
     sfm_scene_box,
 )
 from atlasgs_ns.fusion.frames import DepthFrame
@@ -42,25 +41,36 @@ def test_a_room_keeps_one_centimetre_voxels_and_a_short_truncation():
     room = frames_of(1.8, 5.9)
     trunc = default_depth_trunc(room)
     assert 5.9 < trunc <= 1.1 * 5.9 + 1e-6
-    assert default_voxel_size(room, extent(room)) == pytest.approx(0.01)
+    assert default_voxel_size(extent(room)) == pytest.approx(0.01)
 
 
 def test_a_far_range_depth_set_gives_a_larger_truncation_and_voxel():
     room, block = frames_of(1.8, 5.9), frames_of(4.3, 36.0)
     assert default_depth_trunc(block) > 36.0 > 4 * default_depth_trunc(room)
-    voxel = default_voxel_size(block, extent(block))
-    assert voxel > 0.02 > default_voxel_size(room, extent(room))
-    # the finer of extent / 1024 and half the pixel footprint at the median depth
-    footprint = pixel_footprint(block)
-    assert footprint == pytest.approx(np.median(np.linspace(4.3, 36.0, 120)) / 114.25, rel=1e-3)
-    assert voxel == pytest.approx(min(extent(block) / 1024, footprint / 2))
+    voxel = default_voxel_size(extent(block))
+    assert voxel > 0.02 > default_voxel_size(extent(room))
+    assert voxel == pytest.approx(extent(block) / 1024)
+
+
+def test_finer_views_of_the_same_block_keep_its_voxel():
+    # 4x the focal length (a pixel a quarter the size on the surface) of the same depth range: the voxel follows
+    # the scene box, not the pixels (half a pixel's footprint, 1.2 cm on urban-full, gave a mesh whose plane fits
+    # did not finish), so the mesh size stays bounded by 1024 voxels across
+    coarse = frames_of(4.3, 36.0)
+    fine = [DepthFrame(depth=f.depth, K=K_HALF * np.array([[4.0], [4.0], [1.0]]), viewmat=f.viewmat) for f in coarse]
+    auto_coarse = resolve_fusion_settings(coarse, None, None)["voxel_size"][0]
+    auto_fine = resolve_fusion_settings(fine, None, None)["voxel_size"][0]
+    assert auto_fine == pytest.approx(extent(fine) / 1024, rel=0.05)
+    assert auto_coarse == pytest.approx(extent(coarse) / 1024, rel=0.05)
+    half_fine_pixel = np.median(np.linspace(4.3, 36.0, 120)) / (4 * 114.25) / 2
+    assert auto_fine > 1.3 * half_fine_pixel
 
 
 def test_explicit_values_win_and_are_named_as_the_source():
     block = frames_of(4.3, 36.0)
     auto = resolve_fusion_settings(block, None, None)
     assert auto["voxel_size"][0] > 0.02 and auto["depth_trunc"][0] > 36.0
-    assert "percentile" in auto["depth_trunc"][1] and "footprint" in auto["voxel_size"][1]
+    assert "percentile" in auto["depth_trunc"][1] and "/ 1024" in auto["voxel_size"][1]
     given = resolve_fusion_settings(block, 0.05, 12.0)
     assert given == {"depth_trunc": (12.0, "--depth-trunc"), "voxel_size": (0.05, "--voxel-size")}
 
@@ -127,7 +137,7 @@ def test_bad_inputs_are_named():
     with pytest.raises(ValueError, match="at least one finite SfM point"):
         sfm_scene_box(np.full((3, 3), np.nan), np.zeros((1, 3)))
     with pytest.raises(ValueError, match="scene box side must be positive"):
-        default_voxel_size(frames_of(1.0, 2.0), 0.0)
+        default_voxel_size(0.0)
     assert isinstance(SceneBox(np.zeros(3), np.ones(3)).largest_side, float)
 
 

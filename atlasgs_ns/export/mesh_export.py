@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import dataclasses
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple
@@ -15,9 +16,9 @@ from scipy.spatial import cKDTree
 from atlasgs_ns.data.contract import CLASS_NAMES
 from atlasgs_ns.export.run_config import RunConfigError, read_run_config
 from atlasgs_ns.export.scene_defaults import (CELLS_ACROSS, CROP_MARGIN_FRACTION, DEPTH_MARGIN, DEPTH_PERCENTILE,
-                                              MIN_BOX_MARGIN, MIN_VOXEL_M, default_crop_margin, default_depth_trunc,
-                                              default_voxel_size, exclude_outside_box, exclude_unsupported,
-                                              input_scene_box, pixel_footprint, support_radius)
+                                              MIN_BOX_MARGIN, MIN_VOXEL_M, default_crop_margin,
+                                              default_depth_trunc, default_voxel_size, exclude_outside_box, exclude_unsupported,
+                                              input_scene_box, support_radius)
 from atlasgs_ns.file_modes import replace_atomically
 from atlasgs_ns.fusion.frames import DepthFrame
 from atlasgs_ns.fusion.fuse import fuse_tsdf
@@ -173,17 +174,23 @@ class ExportAtlasGSMesh:
                 CONSOLE.print(f"Scene box of the rendered depth (+{margin:.3g} per side, {source}): "
                               f"{[round(v, 3) for v in crop[0]]} .. {[round(v, 3) for v in crop[1]]}")
         CONSOLE.print(f"Fusing {len(frames)} views (voxel {voxel_size:.4g}, backend {self.backend})")
+        started = time.perf_counter()
         mesh = fuse_tsdf(frames, voxel_size=voxel_size, sdf_trunc=self.sdf_trunc, depth_trunc=depth_trunc,
                          backend=self.backend, crop_box=crop, min_cluster_triangles=self.min_cluster_triangles,
                          progress=True, max_blocks=self.max_blocks)
         if mesh.is_empty():
             raise RuntimeError("TSDF fusion produced an empty mesh: check --depth-trunc, --voxel-size and the run")
+        CONSOLE.print(f"Fused mesh: {mesh.num_faces} faces, {mesh.num_vertices} vertices "
+                      f"({time.perf_counter() - started:.0f} s)")
         structure_files = []
         if with_semantics:
+            CONSOLE.print("Fitting the floor, ceiling and wall planes to the mesh (structure.json, floor plan)")
+            started = time.perf_counter()
             mesh, structure_files = export_step.structure_step(
                 mesh, frames, planes, self.output_dir, self.overwrite,
                 self.snap_tolerance if self.snap_to_planes else None, self._fit_config(voxel_size),
                 {"config": str(self.load_config), "mesh": mesh_path.name}, CONSOLE.print)
+            CONSOLE.print(f"Structure step: {time.perf_counter() - started:.0f} s")
         write_mesh(mesh_path, mesh, overwrite=self.overwrite, class_names=CLASS_NAMES if with_semantics else None)
         info = {"mesh": str(mesh_path), "vertices": mesh.num_vertices, "faces": mesh.num_faces,
                 "semantic": with_semantics, "structure_files": structure_files, "snapped": bool(self.snap_to_planes),
@@ -284,7 +291,5 @@ def resolve_fusion_settings(frames: List[DepthFrame], voxel_size: Optional[float
         if extent is None:
             raise ExportSettingsError(f"no rendered depth is within --depth-trunc {trunc[0]}: nothing to fuse")
         side = float(np.max(extent[1] - extent[0]))
-        voxel = (default_voxel_size(frames, side),
-                 f"scene side {side:.3g} / {CELLS_ACROSS}, half pixel footprint {pixel_footprint(frames):.3g}, "
-                 f"at least {MIN_VOXEL_M}")
+        voxel = (default_voxel_size(side), f"scene side {side:.3g} / {CELLS_ACROSS}, at least {MIN_VOXEL_M}")
     return {"depth_trunc": trunc, "voxel_size": voxel}

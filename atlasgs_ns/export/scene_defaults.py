@@ -13,8 +13,10 @@ From the rendered training views (metric DepthFrames) and the scene's SfM points
   which few pixels see (on urban-small a fixed 0.5 m cut 117 of its 1191 m^2 of facade); the margin gives
   them back at any scale while floaters far outside still stay out;
 - depth truncation: the 99.9th percentile of the remaining rendered depth, plus 10 %;
-- voxel size: the finer of (largest side of the scene box / 1024) and (half the pixel footprint at the
-  median rendered depth), never below 1 cm: a room stays at 1 cm, a city block gets a few cm.
+- voxel size: the largest side of the scene box / 1024, never below 1 cm: a room stays at 1 cm, a city block
+  gets a few cm. A finer voxel where the pixels resolve more (half a pixel's footprint at the median rendered
+  depth, the rule before) gave urban-full's 640x480 views 1.2 cm, six times the voxels of 1024 across, and the
+  export's plane fits, whose time grows with the mesh's faces, did not finish within 5 minutes.
 """
 
 from __future__ import annotations
@@ -30,7 +32,6 @@ from atlasgs_ns.fusion.frames import DepthFrame
 
 MIN_VOXEL_M = 0.01
 CELLS_ACROSS = 1024
-VOXELS_PER_PIXEL = 2.0
 DEPTH_PERCENTILE = 99.9
 DEPTH_MARGIN = 1.1
 BOX_PERCENTILE = 0.5
@@ -135,21 +136,8 @@ def default_depth_trunc(frames: Sequence[DepthFrame]) -> float:
     return float(DEPTH_MARGIN * np.percentile(depths, DEPTH_PERCENTILE))
 
 
-def pixel_footprint(frames: Sequence[DepthFrame]) -> float:
-    """Median over the frames of (median valid depth / focal length): one pixel's size on the surface."""
-    sizes = []
-    for frame in frames:
-        d = frame.clean_depth(np.inf)
-        d = d[d > 0]
-        if len(d):
-            sizes.append(float(np.median(d)) / float(0.5 * (frame.K[0, 0] + frame.K[1, 1])))
-    if not sizes:
-        raise ValueError("no rendered pixel has a valid depth: nothing to fuse (is the run trained?)")
-    return float(np.median(sizes))
-
-
-def default_voxel_size(frames: Sequence[DepthFrame], box_side: float) -> float:
-    """max(MIN_VOXEL_M, min(box_side / CELLS_ACROSS, pixel footprint / VOXELS_PER_PIXEL))."""
+def default_voxel_size(box_side: float) -> float:
+    """max(MIN_VOXEL_M, box_side / CELLS_ACROSS)."""
     if not box_side > 0:
         raise ValueError(f"the scene box side must be positive, got {box_side}")
-    return float(max(MIN_VOXEL_M, min(box_side / CELLS_ACROSS, pixel_footprint(frames) / VOXELS_PER_PIXEL)))
+    return float(max(MIN_VOXEL_M, box_side / CELLS_ACROSS))
