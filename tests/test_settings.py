@@ -177,7 +177,10 @@ def test_urban_benchmark_extra_train_args_reach_every_method_before_the_datapars
     assert cpu[-4:] == ["--pipeline.model.structure.use-2d", "False", *extra]
     splat = urban_benchmark.ns_train_args("splatfacto", "gpu", tmp_path, 3000, tmp_path / "runs", extra)
     assert splat[-3:] == [*extra, "atlasgs-data"]  # after the dataparser they would be its arguments
-    assert urban_benchmark.ns_train_args("atlasgs-urban", "gpu", tmp_path, 3000, tmp_path / "runs")[-1] != "0"
+    plain = urban_benchmark.ns_train_args("atlasgs-urban", "gpu", tmp_path, 3000, tmp_path / "runs")
+    assert "--pipeline.model.losses.depth" not in plain
+    assert urban_benchmark.ns_train_args("atlasgs-urban", "gpu", tmp_path, 3000, tmp_path / "runs", extra) == [
+        *plain, *extra]
 
 
 def test_run_configs_from_before_the_refactor_still_load():

@@ -16,8 +16,8 @@ from scipy.spatial import cKDTree
 from atlasgs_ns.data.contract import CLASS_NAMES
 from atlasgs_ns.export.run_config import RunConfigError, read_run_config
 from atlasgs_ns.export.scene_defaults import (CELLS_ACROSS, CROP_MARGIN_FRACTION, DEPTH_MARGIN, DEPTH_PERCENTILE,
-                                              MIN_BOX_MARGIN, MIN_VOXEL_M, default_crop_margin,
-                                              default_depth_trunc, default_voxel_size, exclude_outside_box, exclude_unsupported,
+                                              MIN_BOX_MARGIN, MIN_VOXEL_M, default_crop_margin, default_depth_trunc,
+                                              default_voxel_size, exclude_outside_box, exclude_unsupported,
                                               input_scene_box, support_radius)
 from atlasgs_ns.file_modes import replace_atomically
 from atlasgs_ns.fusion.frames import DepthFrame
