@@ -16,6 +16,7 @@ from torch import Tensor, nn
 
 from atlasgs_ns import distributed
 from atlasgs_ns.data.contract import resolve_scene_kind
+from atlasgs_ns.data.prior_gain import gain_field
 from atlasgs_ns.data.scene_metadata import scene_metadata
 from atlasgs_ns.model import losses
 from atlasgs_ns.model.anchor_field import decode_surfels, frustum_anchor_mask, init_anchor_params
@@ -153,6 +154,9 @@ class AtlasGSModel(Model):
                              else alignment.scale_shift.float(), persistent=False)
         self.register_buffer("prior_aligned", torch.zeros(n_images, dtype=torch.bool) if alignment is None
                              else alignment.usable.clone(), persistent=False)
+        no_gain = alignment is None or alignment.log_gain is None
+        self.register_buffer("prior_log_gain", torch.zeros(n_images, 1, 1) if no_gain else alignment.log_gain.float(),
+                             persistent=False)
         self.planes = build_plane_indicators(scene, self.scene_kind, self.config.structure)
         self.structure = StructureTerms(self.planes, self.config.structure, scene)
         self.ssim = SSIM(data_range=1.0, size_average=True, channel=3)
@@ -324,12 +328,17 @@ class AtlasGSModel(Model):
         return image
 
     def _prior_alignment_of(self, batch) -> Dict[str, Tensor]:
-        """The batch image's fixed depth-prior alignment (mono_depth_loss's fixed_scale_shift / fixed_usable)."""
+        """The batch image's fixed depth-prior alignment (mono_depth_loss's fixed_scale_shift / fixed_usable /
+        fixed_gain)."""
         index = batch.get("image_idx")
         if index is None or self.config.losses.depth_fit != "sfm" or not self.training:  # eval: other images
             return {}
         index = torch.as_tensor(index, device=self.prior_scale_shift.device).reshape(-1)[0]
-        return {"fixed_scale_shift": self.prior_scale_shift[index], "fixed_usable": self.prior_aligned[index]}
+        fixed = {"fixed_scale_shift": self.prior_scale_shift[index], "fixed_usable": self.prior_aligned[index]}
+        if self.prior_log_gain.shape[-1] >= 2:  # the dataparser's depth_prior_gain_nodes (0: no gain)
+            height, width = batch.get("mono_depth", batch["image"]).shape[:2]
+            fixed["fixed_gain"] = gain_field(self.prior_log_gain[index], height, width)[..., None]
+        return fixed
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
         w = self.config.losses

@@ -88,10 +88,20 @@ def prior_to_render_fit(
     return torch.where(fixed_usable, fixed[0], a), torch.where(fixed_usable, fixed[1], b)
 
 
+def with_gain(target: Float[Tensor, "M"], gain: Optional[Tensor], usable: Optional[Bool[Tensor, ""]],
+              prior_kind: str) -> Float[Tensor, "M"]:
+    """The fixed-aligned depth target times the image's smooth gain (data/prior_gain.py), a disparity target
+    divided by it; unchanged without a gain or where the image has no fixed alignment."""
+    if gain is None or usable is None:
+        return target
+    g = gain.reshape(-1).to(target)
+    return torch.where(usable, target * g if prior_kind == "depth" else target / g, target)
+
+
 def aligned_prior_inverse_depth(
     depth: Float[Tensor, "H W 1"], prior: Float[Tensor, "H W 1"], mask: Bool[Tensor, "H W 1"], prior_kind: str,
     robust_iterations: int = 3, fixed_scale_shift: Optional[Float[Tensor, "2"]] = None,
-    fixed_usable: Optional[Bool[Tensor, ""]] = None,
+    fixed_usable: Optional[Bool[Tensor, ""]] = None, fixed_gain: Optional[Float[Tensor, "H W 1"]] = None,
 ) -> tuple[Float[Tensor, "H W 1"], Bool[Tensor, "H W 1"]]:
     """(1 / t, where t > 0): the affine-invariant prior mapped into the render's units by the least-squares
     scale and shift that best explain the (detached) rendered `depth` (or by the image's fixed alignment, see
@@ -104,7 +114,7 @@ def aligned_prior_inverse_depth(
     d_flat = torch.where(flat, d.reshape(-1), torch.zeros_like(d.reshape(-1)))
     p_flat = torch.where(flat, prior.reshape(-1).to(d.dtype), torch.zeros_like(d_flat))  # NaN where invalid
     a, b = prior_to_render_fit(p_flat, d_flat, flat.to(d.dtype), robust_iterations, fixed_scale_shift, fixed_usable)
-    aligned = (a * p_flat + b).reshape(d.shape)
+    aligned = with_gain(a * p_flat + b, fixed_gain, fixed_usable, prior_kind).reshape(d.shape)
     ok = mask & (aligned > 1e-6)
     safe = torch.where(ok, aligned, torch.ones_like(aligned))
     return torch.where(ok, safe if prior_kind == "disparity" else 1.0 / safe, torch.zeros_like(safe)), ok
@@ -145,6 +155,7 @@ def mono_depth_loss(
     inverse_depth_square: Optional[Float[Tensor, "H W 1"]] = None,
     fixed_scale_shift: Optional[Float[Tensor, "2"]] = None,
     fixed_usable: Optional[Bool[Tensor, ""]] = None,
+    fixed_gain: Optional[Float[Tensor, "H W 1"]] = None,
 ) -> Tensor:
     """Depth loss against an affine-invariant prior (paper eq. 8).
 
@@ -163,7 +174,8 @@ def mono_depth_loss(
     fit where the image has none (`fixed_usable` False). A per-image fit to the render cannot see a plane that
     sits in front of its true place: moving a plane along its normal scales its depth map by one factor, which
     the fitted scale absorbs, so on views dominated by a textureless wall or ceiling the per-step forms leave
-    the surface wherever it drifted; the fixed alignment does not.
+    the surface wherever it drifted; the fixed alignment does not. `fixed_gain` (with "sfm") multiplies the
+    fixed-aligned depth target by the image's smooth gain (`with_gain`).
     `fit` "render_to_prior" (blended / median only) aligns the render to the prior as the paper writes it,
     ((w D + q) - D_prior) relative to the prior's mean. `robust_fit` reweights the fit (see
     `fit_scale_shift_robust`) so that a floater's pixels do not shift the target of the whole image.
@@ -172,8 +184,9 @@ def mono_depth_loss(
     mask = prior_valid & render_valid
     iterations = 3 if robust_fit else 0
     fixed = fixed_scale_shift if fit == "sfm" else None
+    gain = fixed_gain if fixed is not None else None
     if form == "surfel":
-        tau, ok = aligned_prior_inverse_depth(depth, prior, mask, prior_kind, iterations, fixed, fixed_usable)
+        tau, ok = aligned_prior_inverse_depth(depth, prior, mask, prior_kind, iterations, fixed, fixed_usable, gain)
         if alpha is None or inverse_depth is None or inverse_depth_square is None:
             raise ValueError("mono_depth_loss form 'surfel' needs alpha, inverse_depth and inverse_depth_square")
         error = surfel_depth_error(alpha, inverse_depth, inverse_depth_square, tau)
@@ -194,7 +207,7 @@ def mono_depth_loss(
         scale = _masked_mean(p.abs(), flat).clamp_min(1e-6)
     else:
         a, b = prior_to_render_fit(p, d, m, iterations, fixed, fixed_usable)
-        residual = d - (a * p + b)
+        residual = d - with_gain(a * p + b, gain, fixed_usable, prior_kind)
         scale = _masked_mean(d.detach().abs(), flat).clamp_min(1e-6)  # relative error: disparity and depth alike
     relative = residual / scale
     loss = _masked_mean(relative.pow(2) if norm == "l2" else relative.abs(), flat)
