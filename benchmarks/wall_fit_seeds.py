@@ -29,8 +29,8 @@ from typing import Dict, List
 import numpy as np
 
 
-def parse_variant(text: str) -> Dict[str, float]:
-    """`default` or `name=value,...` of FitConfig fields."""
+def parse_variant(text: str) -> Dict[str, object]:
+    """`default` or `name=value,...` of FitConfig fields (ints, floats, or strings such as ransac_backend=numpy)."""
     from atlasgs_ns.structure_export.planes import FitConfig
 
     if text == "default":
@@ -41,7 +41,8 @@ def parse_variant(text: str) -> Dict[str, float]:
         name, _, value = item.partition("=")
         if name not in known or not value:
             raise SystemExit(f"--variant {text}: {name!r} is not a FitConfig field=value")
-        out[name] = int(value) if known[name] in (int, "int") else float(value)
+        kind = known[name]
+        out[name] = int(value) if kind in (int, "int") else float(value) if kind in (float, "float") else value
     return out
 
 

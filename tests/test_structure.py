@@ -231,6 +231,29 @@ def test_a_slanted_strip_of_a_wall_is_no_wall_of_its_own(slant_deg, strip):
     assert len(alone) == 2 and min(abs(s.normal[0]) for s in alone) < math.cos(math.radians(slant_deg - 1.0))
 
 
+@pytest.mark.parametrize("backend", ["numpy", "open3d"])
+def test_the_wall_fit_runs_on_either_ransac_backend(backend, monkeypatch):
+    """FitConfig.ransac_backend reaches every RANSAC of the fit (the GPU machine has no open3d: numpy there), and
+    either backend finds the clean wall."""
+    import atlasgs_ns.structure_export.planes as planes
+
+    if backend == "open3d" and not open3d_available():
+        pytest.skip("open3d is not installed")
+    used = []
+    original = planes.fit_plane_ransac
+
+    def recording(*args, **kwargs):
+        fit = original(*args, **kwargs)
+        used.append(fit.backend)
+        return fit
+
+    monkeypatch.setattr(planes, "fit_plane_ransac", recording)
+    up, inside = np.array([0.0, 0.0, 1.0]), np.array([1.0, 1.5, 1.2])
+    segments = fit_wall_segments(_wall_with_slanted_strip(6.0, 0.8), up, inside, replace(FitConfig(), ransac_backend=backend))
+    assert used and set(used) == {backend}
+    assert len(segments) == 1 and segments[0].normal[0] > math.cos(math.radians(0.5))
+
+
 def test_a_segment_on_a_diagonal_slice_of_a_thick_wall_gets_the_wall_direction():
     """A wall 12 cm thick (cells spread over four inlier bands, all facing it) whose segment came from a slice
     crossing it 1.5 deg off (what RANSAC's band can take from a thick facade): the refit to the slab, its ends

@@ -20,7 +20,7 @@ import numpy as np
 from jaxtyping import Bool, Float
 from scipy.spatial import cKDTree
 
-from atlasgs_ns.atlanta.ransac import fit_plane_ransac
+from atlasgs_ns.atlanta.ransac import Backend, fit_plane_ransac
 from atlasgs_ns.fusion.mesh import TriangleMesh
 
 OTHER, WALL, FLOOR, CEILING = 0, 1, 2, 3
@@ -109,6 +109,8 @@ class FitConfig:
     """How much more support the direction a weak one is squared to needs (at 2, urban-small's building 4 squared
     its well-fitted 15.7 m^2 side to a 32.1 m^2 slab fitted 5.3 deg off)."""
     seed: int = 0
+    ransac_backend: Backend = "auto"
+    """atlanta.ransac's backend of the wall and plane fits ("auto": open3d where it imports, else numpy)."""
 
     def for_voxel(self, voxel: float) -> "FitConfig":
         """These thresholds for a mesh fused at `voxel`: lengths scaled by voxel / REFERENCE_VOXEL, areas by
@@ -280,7 +282,7 @@ def fit_class_plane(mesh, label: int, gravity: np.ndarray, config: FitConfig = F
 def _ransac(points: np.ndarray, config: FitConfig, rng: np.random.Generator, seed: int) -> tuple[np.ndarray, float]:
     """RANSAC plane (normal, offset) of points [N, 3], hypotheses scored on at most `config.sample` of them."""
     sample = points if len(points) <= config.sample else points[rng.choice(len(points), config.sample, replace=False)]
-    fit = fit_plane_ransac(sample, config.distance, config.iterations, seed)
+    fit = fit_plane_ransac(sample, config.distance, config.iterations, seed, config.ransac_backend)
     return fit.normal, fit.offset
 
 
