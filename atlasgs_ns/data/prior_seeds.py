@@ -37,11 +37,8 @@ class PriorAlignment:
 
     def depth(self, prior: np.ndarray, prior_kind: str) -> np.ndarray:
         """[H, W] metric z-depth of an [H, W] prior (0 or below where the aligned prior is not positive)."""
-        aligned = self.scale * np.asarray(prior, dtype=np.float64) + self.shift
-        if prior_kind == "disparity":
-            positive = aligned > 0
-            aligned = np.where(positive, 1.0 / np.where(positive, aligned, 1.0), 0.0)
-        depth = aligned
+        aligned = self.scale * prior + self.shift  # the prior's own precision (float32 maps stay float32)
+        depth = aligned if prior_kind == "depth" else 1.0 / np.where(aligned > 0, aligned, np.inf)
         if self.log_gain is None:
             return depth
         return depth * gain_field_np(self.log_gain, *depth.shape)
