@@ -25,7 +25,7 @@ def _plane_depth() -> np.ndarray:
 
 def test_hat_weights_interpolate_linearly_and_sum_to_one():
     t = np.array([0.0, 0.125, 0.5, 0.9, 1.0])
-    weights = hat_weights(t, 5)
+    weights = hat_weights(torch.from_numpy(t), 5).numpy()
     np.testing.assert_allclose(weights.sum(1), 1.0)
     np.testing.assert_allclose(weights @ np.arange(5.0), t * 4)  # the node positions are reproduced exactly
 
@@ -34,7 +34,7 @@ def test_the_fit_recovers_a_bilinear_field_from_its_samples():
     rng = np.random.default_rng(0)
     truth = _smooth_log_gain(rng)
     xy = rng.uniform([0, 0], [W, H], (400, 2))
-    wx, wy = hat_weights(xy[:, 0] / W, 5), hat_weights(xy[:, 1] / H, 5)
+    wx, wy = (hat_weights(torch.from_numpy(v), 5).numpy() for v in (xy[:, 0] / W, xy[:, 1] / H))
     samples = np.einsum("mi,ij,mj->m", wy, truth, wx)
     fitted = fit_log_gain(xy, samples, W, H, nodes=5, smoothness=1e-4)
     np.testing.assert_allclose(fitted, truth, atol=2e-3)
@@ -52,7 +52,7 @@ def test_the_field_is_exp_of_the_bilinear_interpolation_at_pixel_centres():
     rng = np.random.default_rng(2)
     log_gain = _smooth_log_gain(rng)
     field = gain_field_np(log_gain, H, W)
-    rows, cols = hat_weights((np.arange(H) + 0.5) / H, 5), hat_weights((np.arange(W) + 0.5) / W, 5)
+    rows, cols = (hat_weights(torch.from_numpy((np.arange(n) + 0.5) / n), 5).numpy() for n in (H, W))
     np.testing.assert_allclose(field, np.exp(rows @ log_gain @ cols.T), rtol=1e-12)
     assert field.shape == (H, W)
 

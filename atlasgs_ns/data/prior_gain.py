@@ -22,10 +22,11 @@ RIDGE = 1e-3
 """Pull of every node towards 0, relative to the neighbour-difference penalty (keeps the system regular)."""
 
 
-def hat_weights(t: Float[np.ndarray, "m"], nodes: int) -> Float[np.ndarray, "m nodes"]:
+def hat_weights(t: Float[Tensor, "m"], nodes: int) -> Float[Tensor, "m nodes"]:
     """Linear interpolation weights of positions `t` in [0, 1] on `nodes` nodes at 0, 1/(nodes-1), ..., 1."""
-    x = np.clip(np.asarray(t, dtype=np.float64), 0.0, 1.0)[:, None] * (nodes - 1)
-    return np.clip(1.0 - np.abs(x - np.arange(nodes)[None, :]), 0.0, None)
+    x = t.clamp(0.0, 1.0)[:, None] * (nodes - 1)
+    node = torch.arange(nodes, dtype=t.dtype, device=t.device)
+    return (1.0 - (x - node[None, :]).abs()).clamp_min(0.0)
 
 
 def _neighbour_penalty(nodes: int) -> Float[np.ndarray, "k k"]:
@@ -46,17 +47,17 @@ def fit_log_gain(xy: Float[np.ndarray, "m 2"], log_ratio: Float[np.ndarray, "m"]
     or there are fewer than MIN_REFERENCES_PER_NODE references per node."""
     if nodes < 2 or len(log_ratio) < MIN_REFERENCES_PER_NODE * nodes * nodes:
         return np.zeros((max(nodes, 1), max(nodes, 1)))
-    wx, wy = hat_weights(xy[:, 0] / width, nodes), hat_weights(xy[:, 1] / height, nodes)
+    position = torch.from_numpy(np.asarray(xy, dtype=np.float64) / np.array([width, height]))
+    wx, wy = hat_weights(position[:, 0], nodes).numpy(), hat_weights(position[:, 1], nodes).numpy()
     design = (wy[:, :, None] * wx[:, None, :]).reshape(len(log_ratio), -1)
     penalty = smoothness * (_neighbour_penalty(nodes) + RIDGE * np.eye(nodes * nodes))
     values = np.linalg.solve(design.T @ design + penalty, design.T @ np.asarray(log_ratio, dtype=np.float64))
     return values.reshape(nodes, nodes)
 
 
-def _pixel_hat_weights(pixels: int, nodes: int, like: Tensor) -> Float[Tensor, "pixels nodes"]:
-    x = (torch.arange(pixels, dtype=like.dtype, device=like.device) + 0.5) / pixels * (nodes - 1)
-    node = torch.arange(nodes, dtype=like.dtype, device=like.device)
-    return (1.0 - (x[:, None] - node[None, :]).abs()).clamp_min(0.0)
+def _pixel_centres(pixels: int, like: Tensor) -> Float[Tensor, "pixels"]:
+    """Positions in [0, 1] of the centres of `pixels` pixels across an image."""
+    return (torch.arange(pixels, dtype=like.dtype, device=like.device) + 0.5) / pixels
 
 
 def gain_field(log_gain: Float[Tensor, "g g"], height: int, width: int) -> Float[Tensor, "height width"]:
@@ -65,7 +66,8 @@ def gain_field(log_gain: Float[Tensor, "g g"], height: int, width: int) -> Float
     nodes = log_gain.shape[0]
     if nodes < 2:
         return torch.ones(height, width, dtype=log_gain.dtype, device=log_gain.device)
-    rows, cols = _pixel_hat_weights(height, nodes, log_gain), _pixel_hat_weights(width, nodes, log_gain)
+    rows = hat_weights(_pixel_centres(height, log_gain), nodes)
+    cols = hat_weights(_pixel_centres(width, log_gain), nodes)
     return torch.exp(rows @ log_gain @ cols.T)
 
 
