@@ -29,21 +29,26 @@ MIN_PIXELS = 50  # a view contributes to a wall with at least this many of its p
 STRIDE = 2  # every STRIDE-th pixel is back-projected
 
 
-def wall_pixels(points: np.ndarray, segment: dict) -> np.ndarray:
-    """[P] whether the exact depth points [P, 3] lie on the inner part of a true wall segment (gt/planes.json)."""
+def wall_pixels(points: np.ndarray, segment: dict, up: np.ndarray, floor_offset: float) -> np.ndarray:
+    """[P] whether the exact depth points [P, 3] lie on the inner part of a true wall segment (gt/planes.json;
+    heights along `up` above the floor d_f + up.p = 0)."""
     normal, ends = np.asarray(segment["normal"]), np.asarray(segment["endpoints"])
-    along = np.cross([0.0, 0.0, 1.0], normal)
+    along = np.cross(up, normal)
     lo, hi = sorted(ends @ along)
-    t, height = points @ along, points[:, 2]
+    t, height = points @ along, points @ up + floor_offset
     return ((np.abs(points @ normal + segment["offset"]) < ON_WALL_M) & (t > lo + MARGIN_M) & (t < hi - MARGIN_M)
             & (height > MARGIN_M) & (height < segment["height"] - MARGIN_M))
 
 
-def horizontal_direction_error_deg(points: np.ndarray, normal: np.ndarray) -> float:
+def horizontal_direction_error_deg(points: np.ndarray, normal: np.ndarray, up: np.ndarray) -> float:
     """Angle between the horizontal normal of the line fitted (PCA) to the points' plan positions and `normal`."""
-    plan = points[:, :2] - points[:, :2].mean(0)
-    fitted = np.linalg.svd(plan, full_matrices=False)[2][1]
-    return float(np.degrees(np.arccos(min(1.0, abs(fitted @ normal[:2]) / np.linalg.norm(normal[:2])))))
+    from atlasgs_ns.atlanta.wall_directions import horizontal_basis
+    from atlasgs_ns.eval.eval_structure import angle_deg
+
+    basis = horizontal_basis(up)
+    plan = points @ basis.T
+    fitted = np.linalg.svd(plan - plan.mean(0), full_matrices=False)[2][1] @ basis
+    return angle_deg(fitted, normal, sign_free=True)
 
 
 def measure(scene: Path, nodes: int, smoothness: float) -> dict:
@@ -60,7 +65,9 @@ def measure(scene: Path, nodes: int, smoothness: float) -> dict:
     stems = [Path(v.name).stem for v in views]
     _, _, alignments = depth_prior_seed_points(model, views, [files[s] for s in stems], None, kind, 8,
                                                gain_nodes=nodes, gain_smoothness=smoothness)
-    segments = json.loads((scene / "gt" / "planes.json").read_text())["wall_segments"]
+    truth = json.loads((scene / "gt" / "planes.json").read_text())
+    segments, floor_offset = truth["wall_segments"], float(truth["floor_offset"] or 0.0)
+    up = np.asarray(truth["gravity"], dtype=np.float64) / np.linalg.norm(truth["gravity"])
     pooled: Dict[int, List[np.ndarray]] = {k: [] for k in range(len(segments))}
     errors_all, errors_wall = [], []
     for view, stem, alignment in zip(views, stems, alignments):
@@ -78,10 +85,10 @@ def measure(scene: Path, nodes: int, smoothness: float) -> dict:
         exact_points, _ = backproject(exact, ok, view, STRIDE)
         prior_points, _ = backproject(depth, ok, view, STRIDE)
         for k, segment in enumerate(segments):
-            on = wall_pixels(exact_points, segment)
+            on = wall_pixels(exact_points, segment, up, floor_offset)
             if on.sum() >= MIN_PIXELS:
                 pooled[k].append(prior_points[on])
-    walls = {k: horizontal_direction_error_deg(np.concatenate(p), np.asarray(segments[k]["normal"]))
+    walls = {k: horizontal_direction_error_deg(np.concatenate(p), np.asarray(segments[k]["normal"]), up)
              for k, p in pooled.items() if p}
     directions = np.array(list(walls.values()))
     return {"nodes": nodes, "smoothness": smoothness, "views": len(errors_all),
