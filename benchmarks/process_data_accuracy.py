@@ -35,7 +35,7 @@ sys.path.insert(0, str(REPO))
 import pycolmap  # noqa: E402
 
 from atlasgs_ns.data.contract import SceneDataError  # noqa: E402
-from atlasgs_ns.data.synth.make_scene import make_scene  # noqa: E402
+from atlasgs_ns.synth.make_scene import make_scene  # noqa: E402
 from atlasgs_ns.process import sfm  # noqa: E402
 from atlasgs_ns.process.compare import compare_cameras  # noqa: E402
 from atlasgs_ns.process.pipeline import ProcessOptions, process  # noqa: E402

@@ -42,7 +42,7 @@ ROOM_ROTATION_DEG = (38.0, -52.0, 24.0)
 
 def l_room_mesh():
     """Canonical-frame (z up) L-shaped room: inward walls, floor and ceiling of the two arms, three boxes."""
-    from atlasgs_ns.data.synth.layout import tessellate_convex_polygon, tessellate_rectangle
+    from atlasgs_ns.synth.layout import tessellate_convex_polygon, tessellate_rectangle
     from atlasgs_ns.fusion.mesh import TriangleMesh, concatenate_meshes
     from atlasgs_ns.fusion.primitives import box_mesh
 
@@ -64,8 +64,8 @@ def l_room_mesh():
 def l_room_frames(num_views: int, width: int, height: int, seed: int = 0):
     """Exact depth (and a position-coded colour) of the rotated L-room from cameras along both arms:
     (frames, cameras, world-frame ground-truth mesh)."""
-    from atlasgs_ns.data.synth.cameras import intrinsics, look_at
-    from atlasgs_ns.data.synth.world import WorldTransform
+    from atlasgs_ns.synth.cameras import intrinsics, look_at
+    from atlasgs_ns.synth.world import WorldTransform
     from atlasgs_ns.eval.depth_render import PinholeCamera, render_depth
     from atlasgs_ns.fusion.mesh import TriangleMesh
 

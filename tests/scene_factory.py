@@ -1,4 +1,4 @@
-"""Tiny, valid contract scenes for tests (a few milliseconds each; the full generator is atlasgs_ns.data.synth).
+"""Tiny, valid contract scenes for tests (a few milliseconds each; the full generator is atlasgs_ns.synth).
 
 The scene is a box room x in [-2, 2], y in [-2, 2], z in [0, 2.5] (metres) with a cabinet
 (class "other") against the +y wall. Cameras stand near y = -1 at eye height and look at that wall,

@@ -591,7 +591,7 @@ def synth_scene(tmp_path_factory):
     """The generator's small indoor preset in a rotated world, read through the dataparser (~30 s)."""
     from atlasgs_ns.data import contract
     from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
-    from atlasgs_ns.data.synth.make_scene import make_scene
+    from atlasgs_ns.synth.make_scene import make_scene
 
     root = tmp_path_factory.mktemp("atlanta_synth") / "scene"
     make_scene(root, preset="small", seed=3, rotate_world=True)

@@ -41,7 +41,7 @@ def test_mesh_and_metrics_files_follow_the_umask(tmp_path, umask_027):
 
 
 def test_generated_scene_folder_follows_the_umask(tmp_path, umask_027):
-    from atlasgs_ns.data.synth.make_scene import make_scene
+    from atlasgs_ns.synth.make_scene import make_scene
 
     summary = make_scene(tmp_path / "scene", preset="small", num_views=4, width=80, height=60)
     assert _mode(summary.out_dir) == 0o750

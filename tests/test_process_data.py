@@ -15,7 +15,7 @@ import pytest
 import tyro
 
 from atlasgs_ns.data.contract import SceneDataError
-from atlasgs_ns.data.synth.make_scene import make_scene
+from atlasgs_ns.synth.make_scene import make_scene
 from atlasgs_ns.priors.checkpoints import MissingWeightsError
 from atlasgs_ns.process import frames, sfm
 from atlasgs_ns.process.cli import main

@@ -14,8 +14,8 @@ import pytest
 
 from atlasgs_ns.atlanta.frames import PlaneEstimate
 from atlasgs_ns.data import contract
-from atlasgs_ns.data.synth.layout import make_room, make_urban_block
-from atlasgs_ns.data.synth.world import WorldTransform
+from atlasgs_ns.synth.layout import make_room, make_urban_block
+from atlasgs_ns.synth.world import WorldTransform
 from atlasgs_ns.eval.depth_render import PinholeCamera, render_depth
 from atlasgs_ns.fusion import DepthFrame, TriangleMesh, concatenate_meshes, fuse_tsdf, read_mesh, write_mesh
 from atlasgs_ns.fusion.primitives import box_mesh, look_at_viewmat
@@ -515,7 +515,7 @@ def test_floorplan_files_are_written_atomically(tmp_path):
 
 
 def test_generator_wall_segments_match_the_walls_of_its_mesh(tmp_path):
-    from atlasgs_ns.data.synth.writer import planes_record, write_gt_mesh
+    from atlasgs_ns.synth.writer import planes_record, write_gt_mesh
     from atlasgs_ns.eval.structure_truth import read_structure_truth, walls_from_mesh
 
     world = WorldTransform.random(np.random.default_rng(5))
@@ -537,7 +537,7 @@ def test_generator_wall_segments_match_the_walls_of_its_mesh(tmp_path):
 def test_generator_facades_are_the_wall_faces_of_its_city_block(tmp_path):
     """Urban gt: one wall segment per facade of every building, tagged with its building, its normal out into the
     street, and together they hold exactly the block's wall faces."""
-    from atlasgs_ns.data.synth.writer import planes_record, write_gt_mesh
+    from atlasgs_ns.synth.writer import planes_record, write_gt_mesh
     from atlasgs_ns.eval.structure_truth import read_structure_truth
     from atlasgs_ns.structure_export.structure import point_segment_distance
 

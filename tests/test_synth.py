@@ -1,4 +1,4 @@
-"""Tests of the synthetic Atlanta-world scene generator (atlasgs_ns.data.synth)."""
+"""Tests of the synthetic Atlanta-world scene generator (atlasgs_ns.synth)."""
 
 from __future__ import annotations
 
@@ -14,9 +14,9 @@ import pycolmap
 import pytest
 from scipy.spatial.transform import Rotation
 
-import atlasgs_ns.data.synth.make_scene as make_scene_module
-from atlasgs_ns.data.synth.make_scene import make_scene
-from atlasgs_ns.data.synth.presets import PRESETS
+import atlasgs_ns.synth.make_scene as make_scene_module
+from atlasgs_ns.synth.make_scene import make_scene
+from atlasgs_ns.synth.presets import PRESETS
 
 H, W, N_VIEWS = 240, 320, 32
 
