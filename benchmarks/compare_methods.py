@@ -27,7 +27,6 @@ METHODS = {
     "atlasgs-no-priors": ("atlasgs", "no-priors"),
     "atlasgs-no-scale-cap": ("atlasgs", "no-scale-cap"),
     "atlasgs-no-depth": ("atlasgs", "no-depth"),  # the depth prior's A/B (normal prior kept)
-    "atlasgs-depth-per-step-0.25": ("atlasgs", "depth-per-step-0.25"),  # the depth term every preset had before
     "atlasgs-offsets-from-surfels": ("atlasgs", "offsets-from-surfels"),  # the plane offsets learnt as in the paper
     "atlasgs-seeded": ("atlasgs", "seeded"),
     "atlasgs-seeded-no-2d": ("atlasgs", "seeded-no-2d"),

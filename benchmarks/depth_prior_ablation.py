@@ -1,7 +1,7 @@
-"""Benchmark: what the monocular depth loss does to the mesh, form by form (CPU, `atlasgs-small`).
+"""Benchmark: what the monocular depth loss does to the mesh, on and off (CPU, `atlasgs-small`).
 
     python benchmarks/depth_prior_ablation.py --scene warped=scenes/small --scene exact=scenes/small_exact \
-        --variants off sfm per-step-0.25 --seeds 0 1 --out benchmarks/results/depth_prior --jobs 2
+        --variants off sfm --seeds 0 1 --out benchmarks/results/depth_prior --jobs 2
 
 Each (scene, variant, seed) trains `atlasgs-small` for --steps, exports its mesh and scores it with the same
 tools as compare_methods.py. Jobs run --jobs at a time, each with one CPU thread (two torch processes with
@@ -27,20 +27,7 @@ from compare_methods import NO_EVAL, train_export_evaluate  # noqa: E402
 # ablation name -> variant of atlasgs_ns/presets/variants.json (None: the preset's own depth term)
 VARIANTS = {
     "off": "no-depth",
-    "sfm": None,  # the default: each prior mapped by its fixed alignment to the SfM depths, weight 10
-    "sfm-0.25": "depth-sfm-0.25",
-    "sfm-2.5": "depth-2.5",
-    "per-step": "depth-per-step",  # scale and shift fitted to the render every step (the paper's form), 10
-    "per-step-0.25": "depth-per-step-0.25",  # the form every preset had before (blended depth, weight 0.25)
-    # forms of per-step-0.25 measured before: the gradient through the rasterizer's ray-splat depth
-    # (orientation included), the paper's fit direction, the median / every surfel's depth, a robust fit
-    "per-step-0.25-turn": "depth-turn",
-    "per-step-0.25-turn-robust": "depth-turn-robust",
-    "per-step-0.25-paper-fit": "depth-paper-fit",
-    "per-step-0.25-median": "depth-median",
-    "per-step-0.25-surfel": "depth-surfel",
-    "per-step-0.25-surfel-robust": "depth-surfel-robust",
-    "per-step-0.25-surfel-turn-robust": "depth-surfel-turn-robust",
+    "sfm": None,  # the preset's term: each prior mapped by its fixed alignment to the SfM depths
 }
 COLUMNS = ["test_psnr", "anchors", "Acc", "Comp", "CD", "Prec", "Recall", "F1"]
 

@@ -20,7 +20,7 @@ from atlasgs_ns.render import RasterizerConfig, SurfelCamera, rasterize_surfels 
 
 REL_TOL, COS_TOL = 1e-3, 0.99
 OUTPUTS = ["features", "alpha", "depth", "depth_median", "normals", "normals_from_depth", "distortion",
-           "detached_features", "inverse_depth_square"]
+           "detached_features", "inverse_depth"]
 INPUTS = ["means", "quats", "scales", "opacities", "features", "detached_features"]
 
 
@@ -48,7 +48,7 @@ def render(scene: dict, backend: str, weights: dict | None, **options):
     out = rasterize_surfels(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],
                             leaves["features"], cam, detached_features=leaves["detached_features"],
                             background=torch.full((leaves["features"].shape[1],), 0.3, device=scene["means"].device),
-                            need_depth_moments=True, config=RasterizerConfig(backend=backend, **options))
+                            config=RasterizerConfig(backend=backend, **options))
     maps = {k: getattr(out, k).float() for k in OUTPUTS}
     if weights is None:
         g = torch.Generator(device="cpu").manual_seed(0)

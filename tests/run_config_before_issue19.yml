@@ -217,11 +217,7 @@ pipeline: !!python/object:atlasgs_ns.engine.trainer.AtlasGSPipelineConfig
     losses: !!python/object:atlasgs_ns.model.atlasgs_model.LossWeights
       compile: true
       depth: 0.25
-      depth_fit: prior_to_render
-      depth_form: blended
       depth_norm: l2
-      depth_orientation_grad: false
-      depth_robust_fit: false
       depth_start: 0
       distortion: 0.01
       distortion_start: 3000

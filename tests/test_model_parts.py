@@ -143,43 +143,30 @@ def test_statistics_of_rarely_seen_slots_accumulate_until_judged():
     assert stats.slot_count.tolist() == [0.0, 0.0]
 
 
-def _one_layer(depth):
-    """The blended sums of a render where one opaque surfel covers every pixel at `depth`."""
-    return dict(alpha=torch.ones_like(depth), inverse_depth=1.0 / depth, inverse_depth_square=1.0 / depth**2)
-
-
-@pytest.mark.parametrize("form", ["surfel", "blended"])
-def test_depth_loss_is_scale_and_shift_invariant(form):
+def test_depth_loss_is_scale_and_shift_invariant():
     depth = 1.0 + torch.rand(32, 32, 1)
     valid = torch.ones(32, 32, 1, dtype=torch.bool)
 
     def loss(prior, **kwargs):
-        return losses.mono_depth_loss(depth, prior, valid, valid, form=form, **_one_layer(depth), **kwargs)
+        return losses.mono_depth_loss(depth, prior, valid, valid, **kwargs)
 
-    exact = 1e-10 if form == "blended" else 1e-6  # surfel: three float32 sums that nearly cancel
-    assert loss(3.0 * depth + 0.7) < exact
-    assert loss(2.0 / depth + 0.1, prior_kind="disparity") < exact
+    assert loss(3.0 * depth + 0.7) < 1e-10
+    assert loss(2.0 / depth + 0.1, prior_kind="disparity") < 1e-10
     warped = 3.0 * depth + 0.7 + 0.3 * torch.rand_like(depth)
     assert loss(warped) > 1e-4
     # a disparity prior read as depth does not fit
     assert loss(2.0 / depth) > 1e-3
 
 
-@pytest.mark.parametrize("form", ["surfel", "blended"])
-def test_depth_loss_gradient_pulls_towards_the_prior(form):
+def test_depth_loss_gradient_pulls_towards_the_prior():
     depth = (1.0 + torch.rand(16, 16, 1, generator=torch.Generator().manual_seed(0))).requires_grad_(True)
     prior = depth.detach().clone()
     prior[:2] += 0.5
     valid = torch.ones(16, 16, 1, dtype=torch.bool)
-    losses.mono_depth_loss(depth, prior, valid, valid, form=form, **_one_layer(depth)).backward()
+    losses.mono_depth_loss(depth, prior, valid, valid, fixed_scale_shift=torch.tensor([1.0, 0.0]),
+                           fixed_usable=torch.tensor(True)).backward()
     assert depth.grad[:2].mean() < 0  # rows whose prior lies farther are pushed back
-    plain = depth.grad.clone()
-    depth.grad = None
-    losses.mono_depth_loss(depth, prior, valid, valid, form=form, robust_fit=True, **_one_layer(depth)).backward()
-    # with the robust fit the agreeing rows are left (nearly) alone; the plain fit spreads the correction
-    assert depth.grad[:2].mean() < 0
-    assert depth.grad[2:].abs().mean() < 0.1 * depth.grad[:2].abs().mean()
-    assert depth.grad[2:].abs().mean() < plain[2:].abs().mean()
+    assert depth.grad[2:].abs().max() == 0  # with the fixed alignment the agreeing rows are left alone
 
 
 def test_normal_prior_and_consistency_losses():
@@ -219,8 +206,7 @@ def test_masked_losses_equal_the_indexing_forms_and_ignore_invalid_values(kind):
     render_valid = torch.rand(24, 20, 1, generator=g) > 0.2
     prior_with_nan = torch.where(prior_valid, prior, torch.full_like(prior, float("nan")))
     depth_with_zeros = torch.where(render_valid, depth, torch.zeros_like(depth)).requires_grad_(True)
-    loss = losses.mono_depth_loss(depth_with_zeros, prior_with_nan, prior_valid, render_valid, prior_kind=kind,
-                                  form="blended", robust_fit=False)
+    loss = losses.mono_depth_loss(depth_with_zeros, prior_with_nan, prior_valid, render_valid, prior_kind=kind)
     expected = _reference_depth_loss(depth, prior, prior_valid & render_valid, kind)
     assert float(loss) == pytest.approx(float(expected), rel=1e-6)
     loss.backward()
@@ -228,8 +214,7 @@ def test_masked_losses_equal_the_indexing_forms_and_ignore_invalid_values(kind):
     assert depth_with_zeros.grad[~(prior_valid & render_valid)].abs().max() == 0
     few = torch.zeros_like(prior_valid)
     few.view(-1)[:15] = True
-    assert float(losses.mono_depth_loss(depth, prior, few, few, form="blended")) == 0.0
-    assert float(losses.mono_depth_loss(depth, prior, few, few, **_one_layer(depth))) == 0.0
+    assert float(losses.mono_depth_loss(depth, prior, few, few)) == 0.0
 
     n = torch.nn.functional.normalize(torch.randn(24, 20, 3, generator=g, dtype=torch.float64), dim=-1)
     normal_prior = torch.nn.functional.normalize(torch.randn(24, 20, 3, generator=g, dtype=torch.float64), dim=-1)

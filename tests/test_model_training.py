@@ -10,7 +10,6 @@ import pytest
 import torch
 
 from atlasgs_ns.configs.method_configs import build_trainer_config
-from atlasgs_ns.data.prior_gain import gain_field
 
 STEPS = 240
 
@@ -158,7 +157,7 @@ def test_the_depth_loss_gets_each_training_images_fixed_prior_alignment(trained)
     the loss must receive the alignment of the batch's own image, and none when scoring held-out images."""
     pipeline = trained["trainer"].pipeline
     model = pipeline.model
-    assert model.config.losses.depth_fit == "sfm" and model.config.losses.depth > 0
+    assert model.config.losses.depth > 0
     meta = pipeline.datamanager.train_dataparser_outputs.metadata["atlasgs_scene"]
     assert bool(meta.prior_alignment.usable.all())
     model.train()
@@ -167,15 +166,6 @@ def test_the_depth_loss_gets_each_training_images_fixed_prior_alignment(trained)
         got = model._prior_alignment_of(batch)
         index = int(batch["image_idx"])
         assert torch.equal(got["fixed_scale_shift"], meta.prior_alignment.scale_shift[index]) and bool(got["fixed_usable"])
-        assert "fixed_gain" not in got  # the presets fit no gain (depth_prior_gain_nodes 0)
-    default_gain = model.prior_log_gain
-    model.prior_log_gain = torch.randn(len(default_gain), 3, 3, generator=torch.Generator().manual_seed(0)) * 0.02
-    for _ in range(2):  # with a gain (depth_prior_gain_nodes 3), the batch image's own, at its resolution
-        _, batch = pipeline.datamanager.next_train(0)
-        index = int(batch["image_idx"])
-        expected_gain = gain_field(model.prior_log_gain[index], *batch["mono_depth"].shape[:2])[..., None]
-        torch.testing.assert_close(model._prior_alignment_of(batch)["fixed_gain"], expected_gain)
-    model.prior_log_gain = default_gain
     model.eval()
     assert model._prior_alignment_of(batch) == {}
     model.train()

@@ -188,18 +188,3 @@ def test_dataparser_aligns_each_training_prior_to_the_normalised_depth(make_tiny
         true = outputs.dataparser_scale * z[ok]
         assert np.median(np.abs(predicted - true) / true) < 0.02
     assert parser.get_dataparser_outputs("test").metadata["atlasgs_scene"].prior_alignment is None
-
-
-def test_dataparser_fits_each_training_priors_gain_unless_switched_off(make_tiny_scene):
-    """The gain grids (data/prior_gain.py) travel with the alignment: depth_prior_gain_nodes a side, all zeros
-    (no gain) with 0 nodes; the scale and shift do not depend on it."""
-    from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
-
-    scene = make_tiny_scene(n_images=4, hw=(48, 64))
-    got = {}
-    for nodes in (0, 3):
-        parser = AtlasGSDataParserConfig(data=scene, eval_mode="all", depth_prior_gain_nodes=nodes).setup()
-        got[nodes] = parser.get_dataparser_outputs("train").metadata["atlasgs_scene"].prior_alignment
-    assert got[0].log_gain.shape == (4, 1, 1) and not got[0].log_gain.any()
-    assert got[3].log_gain.shape == (4, 3, 3) and got[3].log_gain.abs().sum() > 0
-    torch.testing.assert_close(got[0].scale_shift, got[3].scale_shift)

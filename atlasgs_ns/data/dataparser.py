@@ -63,16 +63,6 @@ class AtlasGSDataParserConfig(DataParserConfig):
     depth_seed_max_error: float = 0.1
     """Skip an image whose aligned prior misses its own SfM depths by more than this (median, relative): it
     gives no seeds, and the depth loss fits its scale and shift to the render instead."""
-    depth_prior_gain_nodes: int = 0
-    """After its scale and shift, give each image's prior a smooth gain fitted to the same SfM depths, on a grid of
-    this many nodes a side (0 = none: scale and shift only, as in the paper). Monocular depth is off by a few per
-    cent in a pattern that varies smoothly across the image, which turns walls seen by few views. Off by default:
-    it helps only surfaces that carry SfM points. Simulated priors (4 % warp), 5 nodes: on the city block the
-    facade directions of the aligned priors alone improve (1.71 -> 1.12 deg on average) and its trainings gain the
-    facade the warp bent, but lose others; in the room, whose walls have almost no SfM points, the gain fitted to
-    the floor and furniture bends the walls (0.76 -> 1.43 deg; trained: F1 81.6 -> 79.4 %, one wall 5.7 deg)."""
-    depth_prior_gain_smoothness: float = 0.1
-    """Weight of the gain's neighbour-difference penalty against its fit (per reference, in log depth squared)."""
 
 
 def skip_folders(config: AtlasGSDataParserConfig) -> List[str]:
@@ -204,19 +194,13 @@ class AtlasGSDataParser(DataParser):
         xyz, rgb, alignments = depth_prior_seed_points(
             model, views, priors.depth, [images_on_disk[s] for s in stems] if seeding else None, meta.depth_prior,
             stride if seeding else ALIGNMENT_REFERENCE_STRIDE, max_relative_error=self.config.depth_seed_max_error,
-            gain_nodes=self.config.depth_prior_gain_nodes, gain_smoothness=self.config.depth_prior_gain_smoothness,
         )
         ok = [usable(a, self.config.depth_seed_max_error) for a in alignments]
         # metric z = a p + b -> normalised z = scale (a p + b); metric 1/z = a p + b -> normalised 1/z = (a p + b) / scale
         unit = scale if meta.depth_prior == "depth" else 1.0 / scale
         scale_shift = torch.tensor([[a.scale * unit, a.shift * unit] if good else [0.0, 0.0]
                                     for a, good in zip(alignments, ok)], dtype=torch.float32).reshape(-1, 2)
-        nodes = max(self.config.depth_prior_gain_nodes, 1)
-        grids = [a.log_gain if good and a.log_gain is not None else np.zeros((nodes, nodes))
-                 for a, good in zip(alignments, ok)]
-        log_gain = torch.tensor(np.stack(grids) if grids else np.zeros((0, nodes, nodes)), dtype=torch.float32)
-        alignment = PriorDepthAlignment(scale_shift=scale_shift, usable=torch.tensor(ok, dtype=torch.bool),
-                                        log_gain=log_gain)
+        alignment = PriorDepthAlignment(scale_shift=scale_shift, usable=torch.tensor(ok, dtype=torch.bool))
         errors = [a.relative_error for a, good in zip(alignments, ok) if good]
         CONSOLE.print(f"depth priors aligned to SfM: {sum(ok)}/{len(views)} images "
                       f"(median error {100 * float(np.median(errors)) if errors else float('nan'):.1f} %)")

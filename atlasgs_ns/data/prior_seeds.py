@@ -19,7 +19,6 @@ import numpy as np
 
 from atlasgs_ns.data import contract
 from atlasgs_ns.data.colmap_model import ColmapModel, ColmapView
-from atlasgs_ns.data.prior_gain import fit_log_gain, gain_field_np
 from atlasgs_ns.data.resize import resize_image
 
 
@@ -32,16 +31,11 @@ class PriorAlignment:
     """Median |aligned - reference depth| / reference depth over the inliers."""
     reference: str = "sfm"
     """"sfm": fitted to the view's own SfM points; "seeds": to the seeds of views aligned before it."""
-    log_gain: Optional[np.ndarray] = None
-    """[G, G] node values of the smooth gain on the aligned depth (prior_gain.py); None: no gain."""
 
     def depth(self, prior: np.ndarray, prior_kind: str) -> np.ndarray:
         """[H, W] metric z-depth of an [H, W] prior (0 or below where the aligned prior is not positive)."""
         aligned = self.scale * prior + self.shift  # the prior's own precision (float32 maps stay float32)
-        depth = aligned if prior_kind == "depth" else 1.0 / np.where(aligned > 0, aligned, np.inf)
-        if self.log_gain is None:
-            return depth
-        return depth * gain_field_np(self.log_gain, *depth.shape)
+        return aligned if prior_kind == "depth" else 1.0 / np.where(aligned > 0, aligned, np.inf)
 
 
 def usable(alignment: Optional[PriorAlignment], max_relative_error: float) -> bool:
@@ -85,12 +79,10 @@ def sample_bilinear(image: np.ndarray, valid: np.ndarray, xy: np.ndarray) -> Tup
 
 
 def align_prior(prior: np.ndarray, valid: np.ndarray, xy: np.ndarray, z: np.ndarray, prior_kind: str,
-                reference: str, min_points: int = 8, gain_nodes: int = 0,
-                gain_smoothness: float = 0.1) -> Optional[PriorAlignment]:
+                reference: str, min_points: int = 8) -> Optional[PriorAlignment]:
     """Scale and shift mapping the prior to metric z-depth (inverse depth for disparity priors), fitted to
-    reference depths `z` [M] seen at COLMAP pixel coordinates `xy` [M,2], and with `gain_nodes` >= 2 the
-    smooth gain on top (prior_gain.fit_log_gain, fitted to the inliers; relative_error stays the scale and
-    shift's). None when too few references fall on valid prior pixels or the fit is not increasing."""
+    reference depths `z` [M] seen at COLMAP pixel coordinates `xy` [M,2]. None when too few references fall
+    on valid prior pixels or the fit is not increasing."""
     values, on_valid = sample_bilinear(prior, valid, xy)
     usable = (z > 0) & on_valid
     source, z_ref = values[usable], z[usable]
@@ -104,12 +96,7 @@ def align_prior(prior: np.ndarray, valid: np.ndarray, xy: np.ndarray, z: np.ndar
     aligned = a * source[keep] + b
     z_fit = aligned if prior_kind == "depth" else 1.0 / np.maximum(aligned, 1e-9)
     relative_error = float(np.median(np.abs(z_fit - z_ref[keep]) / z_ref[keep]))
-    log_gain = None
-    if gain_nodes >= 2:
-        positive = z_fit > 0
-        log_gain = fit_log_gain(xy[usable][keep][positive], np.log(z_ref[keep][positive] / z_fit[positive]),
-                                prior.shape[1], prior.shape[0], gain_nodes, gain_smoothness)
-    return PriorAlignment(a, b, int(keep.sum()), relative_error, reference, log_gain)
+    return PriorAlignment(a, b, int(keep.sum()), relative_error, reference)
 
 
 def sfm_references(view: ColmapView, points_xyz: np.ndarray, row_of_id: dict) -> Tuple[np.ndarray, np.ndarray]:
@@ -172,7 +159,6 @@ def backproject(depth: np.ndarray, keep: np.ndarray, view: ColmapView, stride: i
 def depth_prior_seed_points(model: ColmapModel, views: Sequence[ColmapView], prior_files: Sequence[Path],
                             image_files: Optional[Sequence[Path]], prior_kind: str, stride: int,
                             max_relative_error: float = 0.1, min_points: int = 8, max_passes: int = 3,
-                            gain_nodes: int = 0, gain_smoothness: float = 0.1,
                             ) -> Tuple[np.ndarray, np.ndarray, List[Optional[PriorAlignment]]]:
     """(xyz [N,3] float64 in the COLMAP frame, rgb [N,3] uint8, per-view alignment or None).
 
@@ -180,7 +166,6 @@ def depth_prior_seed_points(model: ColmapModel, views: Sequence[ColmapView], pri
     look at bare walls) are then aligned to the seeds of the views aligned so far, projected into them,
     for up to `max_passes` rounds. A view contributes only when its fit is within `max_relative_error`
     (median, relative), so a prior that is not affine in depth adds nothing rather than a wrong surface.
-    `gain_nodes` >= 2: each alignment also fits the smooth gain of prior_gain.py (to the same references).
     `image_files` None: the seeds get no colours (wanted for their alignments only).
     """
     if stride < 1:
@@ -190,7 +175,7 @@ def depth_prior_seed_points(model: ColmapModel, views: Sequence[ColmapView], pri
     alignments: List[Optional[PriorAlignment]] = []
     for view, (prior, valid) in zip(views, priors):
         xy, z = sfm_references(view, model.points_xyz, row_of_id)
-        alignments.append(align_prior(prior, valid, xy, z, prior_kind, "sfm", min_points, gain_nodes, gain_smoothness))
+        alignments.append(align_prior(prior, valid, xy, z, prior_kind, "sfm", min_points))
 
     seeds: dict = {}
     for round_index in range(max_passes + 1):
@@ -205,8 +190,7 @@ def depth_prior_seed_points(model: ColmapModel, views: Sequence[ColmapView], pri
         newly = 0
         for i in pending:
             xy, z = cloud_references(views[i], cloud)
-            alignments[i] = align_prior(priors[i][0], priors[i][1], xy, z, prior_kind, "seeds", min_points,
-                                        gain_nodes, gain_smoothness)
+            alignments[i] = align_prior(priors[i][0], priors[i][1], xy, z, prior_kind, "seeds", min_points)
             newly += int(usable(alignments[i], max_relative_error))
         if newly == 0:
             break

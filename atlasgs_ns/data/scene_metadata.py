@@ -88,9 +88,6 @@ class PriorDepthAlignment:
     scale_shift: Float[Tensor, "N 2"]
     usable: Bool[Tensor, "N"]
     """Whether the image has an alignment within the dataparser's `depth_seed_max_error`."""
-    log_gain: Optional[Float[Tensor, "N G G"]] = None
-    """Node values of each image's smooth gain on the aligned z-depth (data/prior_gain.py; zeros: none).
-    Unitless, so the normalised frame shares it; a disparity target is divided by the gain."""
 
 
 @dataclass(frozen=True)

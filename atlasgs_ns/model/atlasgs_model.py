@@ -16,7 +16,6 @@ from torch import Tensor, nn
 
 from atlasgs_ns import distributed
 from atlasgs_ns.data.contract import resolve_scene_kind
-from atlasgs_ns.data.prior_gain import gain_field
 from atlasgs_ns.data.scene_metadata import scene_metadata
 from atlasgs_ns.model import losses
 from atlasgs_ns.model.anchor_field import decode_surfels, frustum_anchor_mask, init_anchor_params
@@ -31,7 +30,7 @@ from atlasgs_ns.model.structure import StructureConfig, StructureTerms, build_pl
 from atlasgs_ns.model.visualise import semantic_colormap
 from atlasgs_ns.model.voxel_grid import unique_voxel_centres
 from atlasgs_ns.render import RasterizerConfig, rasterize_surfels
-from atlasgs_ns.render.projection import contract_inverse_depth_square, pixel_grid
+from atlasgs_ns.render.projection import pixel_grid
 
 
 @dataclass
@@ -46,22 +45,6 @@ class LossWeights:
     depth_start: int = 0
     depth_norm: Literal["l2", "l1"] = "l2"
     """Penalty on the relative residual of the aligned depth prior (l2: squared, l1: absolute)."""
-    depth_form: losses.DepthForm = "blended"
-    """What the depth prior supervises: "blended", the rendered depth of each pixel (paper eq. 8); "surfel",
-    every surfel's own depth along each ray, weighted by its blending weight; "median", the median depth."""
-    depth_fit: losses.DepthFit = "sfm"
-    """How each image's prior is mapped to the render's depth: "sfm" (default, beyond the paper) by the image's
-    fixed alignment to the SfM depths, fitted once by the dataparser (per-step fit where it has none);
-    "prior_to_render" fits scale and shift to the render every step; "render_to_prior" is the paper's eq. 8
-    direction of that fit (blended/median only). A fit to the render cannot see a wall or ceiling in front of
-    its true place (losses.mono_depth_loss says why), so the per-step forms leave textureless surfaces where
-    they drifted."""
-    depth_orientation_grad: bool = False
-    """Let the depth loss turn surfels (gradient through the rasterizer's own ray-splat depth). Off: its
-    gradient reaches centres (along their normals) and opacities only: model/depth_planes.py says why."""
-    depth_robust_fit: bool = False
-    """Cauchy-reweighted scale/shift fit, so that pixels disagreeing with the rest of the image (floaters)
-    do not shift every other pixel's target."""
     normal: float = 0.1
     normal_start: int = 0
     semantic: float = 1.0
@@ -154,9 +137,6 @@ class AtlasGSModel(Model):
                              else alignment.scale_shift.float(), persistent=False)
         self.register_buffer("prior_aligned", torch.zeros(n_images, dtype=torch.bool) if alignment is None
                              else alignment.usable.clone(), persistent=False)
-        no_gain = alignment is None or alignment.log_gain is None
-        self.register_buffer("prior_log_gain", torch.zeros(n_images, 1, 1) if no_gain else alignment.log_gain.float(),
-                             persistent=False)
         self.planes = build_plane_indicators(scene, self.scene_kind, self.config.structure)
         self.structure = StructureTerms(self.planes, self.config.structure, scene)
         self.ssim = SSIM(data_range=1.0, size_average=True, channel=3)
@@ -234,9 +214,7 @@ class AtlasGSModel(Model):
         surfels = decode_surfels(self.anchor_params, self.decoders, centre, selected, compiled=compiled)
         background = self._background(self.device)
         semantic_probs = torch.softmax(surfels.semantic_logits, dim=-1)
-        w = self.config.losses
-        depth_form = w.depth_form if self._depth_active() else None
-        planes = depth_form in ("surfel", "blended") and not w.depth_orientation_grad
+        planes = self._depth_active()
         colors, full_background = surfels.colors, background
         if planes:  # blended per pixel with the colours: sum_i w_i r_i and sum_i w_i q_i
             colors = torch.cat([colors, surfel_inverse_depth_planes(surfels.means, surfels.quats, cam.viewmat, cam.K)], -1)
@@ -244,16 +222,14 @@ class AtlasGSModel(Model):
         out = rasterize_surfels(
             surfels.means, surfels.quats, surfels.scales, surfels.opacities, colors, cam,
             near=self.config.near_plane, background=full_background,
-            detached_features=semantic_probs, need_median=not self.training or depth_form == "median",
-            need_distortion=not self.training or self._distortion_active(),
-            need_depth_moments=depth_form == "surfel" and not planes, config=self.config.rasterizer,
+            detached_features=semantic_probs, need_median=not self.training,
+            need_distortion=not self.training or self._distortion_active(), config=self.config.rasterizer,
         )
-        rgb, inverse_depth, inverse_depth_square = out.features[..., :3], out.inverse_depth, out.inverse_depth_square
-        prior_depth = out.depth_median if depth_form == "median" else out.depth  # what the depth loss penalises
+        rgb = out.features[..., :3]
+        prior_depth = out.depth  # what the depth loss penalises
         if planes:
             pixels = pixel_grid(rgb.shape[0], rgb.shape[1], rgb)
             inverse_depth = (out.features[..., 3:6] * pixels).sum(-1, keepdim=True)
-            inverse_depth_square = contract_inverse_depth_square(out.features[..., 6:], pixels)
             has = inverse_depth > 1e-12  # out.depth's value, with the gradient of the planes
             prior_depth = torch.where(has, out.alpha / torch.where(has, inverse_depth, torch.ones_like(inverse_depth)),
                                       torch.zeros_like(inverse_depth))
@@ -272,8 +248,6 @@ class AtlasGSModel(Model):
             "depth": out.depth,
             "depth_median": out.depth_median,
             "prior_depth": prior_depth,
-            "inverse_depth": inverse_depth,
-            "inverse_depth_square": inverse_depth_square,
             "accumulation": alpha,
             "normals": out.normals,
             "depth_normals": out.normals_from_depth,
@@ -328,17 +302,12 @@ class AtlasGSModel(Model):
         return image
 
     def _prior_alignment_of(self, batch) -> Dict[str, Tensor]:
-        """The batch image's fixed depth-prior alignment (mono_depth_loss's fixed_scale_shift / fixed_usable /
-        fixed_gain)."""
+        """The batch image's fixed depth-prior alignment (mono_depth_loss's fixed_scale_shift / fixed_usable)."""
         index = batch.get("image_idx")
-        if index is None or self.config.losses.depth_fit != "sfm" or not self.training:  # eval: other images
+        if index is None or not self.training:  # eval: other images
             return {}
         index = torch.as_tensor(index, device=self.prior_scale_shift.device).reshape(-1)[0]
-        fixed = {"fixed_scale_shift": self.prior_scale_shift[index], "fixed_usable": self.prior_aligned[index]}
-        if self.prior_log_gain.shape[-1] >= 2:  # the dataparser's depth_prior_gain_nodes (0: no gain)
-            height, width = batch.get("mono_depth", batch["image"]).shape[:2]
-            fixed["fixed_gain"] = gain_field(self.prior_log_gain[index], height, width)[..., None]
-        return fixed
+        return {"fixed_scale_shift": self.prior_scale_shift[index], "fixed_usable": self.prior_aligned[index]}
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
         w = self.config.losses
@@ -349,9 +318,7 @@ class AtlasGSModel(Model):
         if "mono_depth" in batch and w.depth > 0 and self.step >= w.depth_start:
             loss["depth_loss"] = w.depth * self.loss_fns.mono_depth_loss(
                 outputs["prior_depth"], batch["mono_depth"], batch["mono_depth_valid"], render_valid, self.depth_prior_kind,
-                norm=w.depth_norm, form=w.depth_form, fit=w.depth_fit, robust_fit=w.depth_robust_fit, alpha=outputs["accumulation"],
-                inverse_depth=outputs["inverse_depth"], inverse_depth_square=outputs["inverse_depth_square"],
-                **self._prior_alignment_of(batch),
+                norm=w.depth_norm, **self._prior_alignment_of(batch),
             )
         if "mono_normal" in batch and w.normal > 0 and self.step >= w.normal_start:
             loss["normal_loss"] = w.normal * self.loss_fns.normal_prior_loss(

@@ -32,7 +32,7 @@ from torch import Tensor
 from atlasgs_ns.compiled import maybe_compiled
 
 from .config import RasterizerConfig
-from .projection import TILE_SIZE, homography_and_inverse_depth, inverse_depth_square_coeffs, perturb_centre
+from .projection import TILE_SIZE, homography_and_inverse_depth, perturb_centre
 from .types import RawRender
 
 GSPLAT_CHANNELS = (1, 2, 3, 4, 8, 16, 32, 64, 128, 256, 512)
@@ -69,17 +69,13 @@ def main_pass_inputs(
     features: Float[Tensor, "N C"],
     depths: Float[Tensor, "N"],
     merged_features: Optional[Float[Tensor, "N E"]],
-    need_depth_moments: bool = False,
 ) -> tuple:
     """(ray transforms carrying the densification perturbation, per-surfel inverse-depth planes, packed
-    channels of the main pass: features, r (3), the square coefficients of r (6, if asked for), merged
-    semantics): the per-surfel math between projection and rasterization, a function of tensors alone so
-    that training steps can run it compiled."""
+    channels of the main pass: features, r (3), merged semantics): the per-surfel math between projection
+    and rasterization, a function of tensors alone so that training steps can run it compiled."""
     T = perturb_centre(ray_transforms, densify)
     _, inv_depth = homography_and_inverse_depth(T)
     main = [features, inv_depth]
-    if need_depth_moments:
-        main.append(inverse_depth_square_coeffs(inv_depth))
     if merged_features is not None:
         # Channels of value exactly 0 whose gradient is w_i * dL/dC: the detached-weight gradient of the
         # semantics, riding on the main pass's backward; with zero values they add nothing to the geometry.
@@ -102,7 +98,6 @@ def rasterize_gsplat(
     detached_features: Optional[Float[Tensor, "N E"]] = None,
     need_distortion: bool = True,
     need_median: bool = True,
-    need_depth_moments: bool = False,
     config: Optional[RasterizerConfig] = None,
 ) -> RawRender:
     from gsplat.cuda._wrapper import (
@@ -145,9 +140,7 @@ def rasterize_gsplat(
     merged = detached_features is not None and config.semantic_pass == "merged" and torch.is_grad_enabled()
     det = None if detached_features is None else detached_features.to(f32)
     prepare = maybe_compiled(main_pass_inputs, config.compile, dynamic=True)
-    T, inv_depth, colors = prepare(ray_transforms[0], densify, features, depths[0], det if merged else None,
-                                   need_depth_moments)
-    moments = 6 if need_depth_moments else 0
+    T, inv_depth, colors = prepare(ray_transforms[0], densify, features, depths[0], det if merged else None)
     render, alpha, render_normals, distort, _ = run(colors, True, need_distortion)
     render, alpha, render_normals = render[0], alpha[0], render_normals[0]
 
@@ -164,7 +157,7 @@ def rasterize_gsplat(
     if det is not None and merged:
         with torch.no_grad():
             values = run(pack_channels(det.detach()), False, False)[0][0, ..., : det.shape[1]]
-        detached = values + render[..., C + 3 + moments : C + 3 + moments + det.shape[1]]
+        detached = values + render[..., C + 3 : C + 3 + det.shape[1]]
     elif det is not None:
         detached = run(pack_channels(det), False, False)[0][0, ..., : det.shape[1]]
 
@@ -173,7 +166,6 @@ def rasterize_gsplat(
         alpha=alpha,
         normals=render_normals,
         inverse_depth_coeffs=render[..., C : C + 3],
-        inverse_depth_square_coeffs=render[..., C + 3 : C + 9] if need_depth_moments else None,
         median_ids=median_ids,
         distortion=distort[0] if need_distortion else None,
         detached_features=detached,

@@ -12,7 +12,7 @@ from atlasgs_ns.compiled import maybe_compiled
 
 from .config import Backend, RasterizerConfig
 from .depth_normals import normals_from_depth
-from .projection import contract_inverse_depth_square, pixel_grid
+from .projection import pixel_grid
 from .types import RawRender, SurfelCamera, SurfelRenderOutput
 
 
@@ -123,8 +123,6 @@ def finish_render(
         visible=raw.radii > 0,
         detached_features=raw.detached_features,
         inverse_depth=inv_sum,
-        inverse_depth_square=None if raw.inverse_depth_square_coeffs is None else contract_inverse_depth_square(
-            raw.inverse_depth_square_coeffs, pixel_grid(raw.alpha.shape[0], raw.alpha.shape[1], raw.alpha)),
         backend=backend,
     )
 
@@ -144,7 +142,6 @@ def rasterize_surfels(
     need_normals_from_depth: bool = True,
     need_distortion: bool = True,
     need_median: bool = True,
-    need_depth_moments: bool = False,
     config: Optional[RasterizerConfig] = None,
 ) -> SurfelRenderOutput:
     """Render 2D Gaussian surfels from one camera; every output is differentiable w.r.t. every input.
@@ -159,9 +156,7 @@ def rasterize_surfels(
             (gradient reaches only these features): `out.detached_features`, no background.
             On gsplat this costs a second, forward-cheap kernel call; on torch one extra matmul.
         need_normals_from_depth / need_distortion / need_median: skip outputs you do not use
-            (they come back as None / None / zeros). need_depth_moments: also blend 1/z_i^2
-            (`out.inverse_depth_square`, six more channels), for losses on every surfel's depth. On gsplat, the median needs a second
-            forward-only pass and distortion is free; on torch distortion costs a little.
+            (they come back as None / None / zeros). On gsplat, the median needs a second forward-only pass and distortion is free; on torch distortion costs a little.
         config: backend ("auto": gsplat for CUDA tensors, torch otherwise), semantic pass, compile,
             chunking and clipping, in one RasterizerConfig (render/config.py; default: its defaults).
 
@@ -177,7 +172,6 @@ def rasterize_surfels(
         means=means, quats=quats, scales=scales, opacities=opacities, features=features,
         viewmat=viewmat, K=K, width=int(camera.width), height=int(camera.height),
         near=near, far=far, detached_features=detached_features, need_distortion=need_distortion,
-        need_depth_moments=need_depth_moments,
     )
     if name == "torch":
         from .torch_backend import rasterize_torch

@@ -95,7 +95,6 @@ def composite_tiles_autograd(
     height: int,
     detached_channels: Optional[Float[Tensor, "N E"]] = None,
     need_distortion: bool = True,
-    need_depth_moments: bool = False,
     chunk: int = 64,
     tile_size: int = TILE_SIZE,
 ) -> CompositeResult:
@@ -212,11 +211,10 @@ def rasterize_torch(
     far: float,
     detached_features: Optional[Float[Tensor, "N E"]] = None,
     need_distortion: bool = True,
-    need_depth_moments: bool = False,
     config: Optional[RasterizerConfig] = None,
 ) -> "RawRender":
     """Torch backend of `rasterize_surfels` (reads config.chunk, radius_clip, composite, max_pairs)."""
-    from .projection import homography_and_inverse_depth, inverse_depth_square_coeffs, perturb_centre, project_surfels
+    from .projection import homography_and_inverse_depth, perturb_centre, project_surfels
     from .types import RawRender
 
     config = config or RasterizerConfig()
@@ -229,8 +227,6 @@ def rasterize_torch(
     bins = bin_surfels_to_tiles(proj.means2d.detach(), proj.radii, proj.depths.detach(), width, height)
     C = features.shape[1]
     parts = [opacities.new_ones(means.shape[0], 1), features, proj.normals, inv_depth]
-    if need_depth_moments:
-        parts.append(inverse_depth_square_coeffs(inv_depth))
     channels = torch.cat(parts, dim=-1)
     args = (W, proj.means2d, opacities, channels, proj.depths, bins, width, height)
     if composite == "fused":
@@ -247,7 +243,6 @@ def rasterize_torch(
         alpha=ch[..., :1],
         normals=ch[..., 1 + C : 4 + C],
         inverse_depth_coeffs=ch[..., 4 + C : 7 + C],
-        inverse_depth_square_coeffs=ch[..., 7 + C : 13 + C] if need_depth_moments else None,
         median_ids=comp.median_ids,
         distortion=comp.distortion,
         detached_features=comp.detached,

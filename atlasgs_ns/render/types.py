@@ -58,9 +58,6 @@ class SurfelRenderOutput:
     detached_features: [H, W, D] extra features composited with *detached* blending weights (no
         gradient to geometry or opacity, full gradient to the features), no background; or None.
     inverse_depth: sum_i w_i / z_i, [H, W, 1] (not normalised).
-    inverse_depth_square: sum_i w_i / z_i^2, [H, W, 1] (not normalised), or None unless asked for
-        (`need_depth_moments`): with `inverse_depth` and `alpha` it gives the weighted error of every
-        surfel's own intersection depth, sum_i w_i (1/z_i - 1/t)^2, not only that of the blend.
     """
 
     features: Float[Tensor, "H W C"]
@@ -75,7 +72,6 @@ class SurfelRenderOutput:
     visible: Bool[Tensor, "N"]
     detached_features: Optional[Float[Tensor, "H W D"]] = None
     inverse_depth: Optional[Float[Tensor, "H W 1"]] = None
-    inverse_depth_square: Optional[Float[Tensor, "H W 1"]] = None
     backend: str = ""
 
     def normals_world(self, camera: SurfelCamera) -> Float[Tensor, "H W 3"]:
@@ -98,4 +94,3 @@ class RawRender:
     inverse_depth_per_surfel: Float[Tensor, "N 3"]  # r_i (differentiable)
     means2d: Tensor
     radii: Int[Tensor, "N"]
-    inverse_depth_square_coeffs: Optional[Float[Tensor, "H W 6"]] = None  # sum_i w_i q_i, q_i = square coeffs of r_i
