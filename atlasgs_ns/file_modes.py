@@ -1,4 +1,4 @@
-"""Permissions for files and folders made with `tempfile` and then moved into place.
+"""Atomic writes, and permissions for files and folders made with `tempfile` and then moved into place.
 
 `tempfile.mkstemp` and `mkdtemp` create 0600 files and 0700 folders whatever the umask, so an output
 written through them and renamed would be private to its owner. Every output gets the mode a plain
@@ -22,12 +22,15 @@ def use_umask(path: Path, directory: bool = False) -> None:
     os.chmod(path, (0o777 if directory else 0o666) & ~current_umask())
 
 
-def replace_atomically(path: Path, data: bytes) -> Path:
+def replace_atomically(path: Path, data: bytes, overwrite: bool = True) -> Path:
     """Writes `data` to a temporary file next to `path` (plain-open() mode) and renames it onto `path`, so a
-    reader never sees a partial file and an interrupted write leaves the old one."""
+    reader never sees a partial file and an interrupted write leaves the old one. `overwrite` False: refuses
+    (FileExistsError) to replace an existing file."""
     import tempfile
 
     path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path}: exists; pass --overwrite to replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:

@@ -29,14 +29,10 @@ METHODS = {
     "atlasgs-no-depth": ("atlasgs", "no-depth"),  # the depth prior's A/B (normal prior kept)
     "atlasgs-offsets-from-surfels": ("atlasgs", "offsets-from-surfels"),  # the plane offsets learnt as in the paper
     "atlasgs-seeded": ("atlasgs", "seeded"),
-    "atlasgs-seeded-no-2d": ("atlasgs", "seeded-no-2d"),
-    "atlasgs-seeded-no-structure": ("atlasgs", "seeded-no-structure"),
-    "atlasgs-seeded-10cm": ("atlasgs", "seeded-10cm"),
-    "atlasgs-voxel-growth-scale": ("atlasgs", "voxel-growth-scale"),
-    "atlasgs-compiled": ("atlasgs", "compiled"),  # = the atlasgs preset, which compiles; A/B: atlasgs-eager
-    "atlasgs-eager": ("atlasgs", "eager"),
+    "atlasgs-eager": ("atlasgs", None),  # the compile switch's A/B: FLAGS below
     "splatfacto": ("splatfacto", None),
 }
+FLAGS = {"atlasgs-eager": ["--pipeline.model.rasterizer.compile", "False"]}  # ns-train flags of a benchmark method
 NO_EVAL = ["--vis", "tensorboard", "--steps-per-eval-image", "1000000", "--steps-per-eval-all-images", "1000000",
            "--steps-per-eval-batch", "0", "--steps-per-save", "1000000"]
 
@@ -49,7 +45,7 @@ def ns_train_args(name: str, scene: Path, steps: int, output_dir: Path, extra: l
     method_args = [method] + (["--variant", variant] if variant else [])
     data_args = ["atlasgs-data"] if method == "splatfacto" else []
     return [*method_args, "--data", str(scene), "--max-num-iterations", str(steps), "--output-dir", str(output_dir),
-            "--experiment-name", name, *NO_EVAL, *extra, *data_args]
+            "--experiment-name", name, *NO_EVAL, *FLAGS.get(name, []), *extra, *data_args]
 
 
 def export_args(config: Path, mesh_dir: Path, voxel_size: float | None, backend: str) -> list:

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch.profiler import ProfilerActivity, profile
 
-from atlasgs_ns.compiled import compiled
+from atlasgs_ns.render.compiled import compiled
 from atlasgs_ns.model.anchor_field import _in_frustum, decode_packed, init_anchor_params
 from atlasgs_ns.model.decoders import SurfelDecoders
 from atlasgs_ns.model.structure import structure_2d_total, structure_3d_total

@@ -41,7 +41,7 @@ METHODS = {
 CPU_VARIANT = "cpu-city-block"
 CPU_STEPS = 600  # the length the variant's schedule is written for (a variant's step fields are not scaled)
 CPU_LR = ["--lr-decay-steps", "40000"]  # the rates of the paper schedule's first steps (decaying over 600 steps
-# the block stops fitting: test PSNR 11.3 against 23.6 dB, BENCHMARKS.md "City blocks")
+# the block stops fitting: AtlasGSTrainerConfig.lr_decay_steps)
 STRUCTURE_FLAGS = {"no-2d": ["--pipeline.model.structure.use-2d", "False"],
                    "no-structure": ["--pipeline.model.structure.enabled", "False"]}
 

@@ -5,11 +5,11 @@
 # Outputs go to $DEMO_DIR (default outputs/demo), each stage's full output to $DEMO_DIR/logs/.
 # Run it again after an interruption: an existing scene is reused (never overwritten), and training
 # resumes from the run's last checkpoint (saved every 100 steps).
-# CPU threads: ATLASGS_CPU_THREADS, else OMP_NUM_THREADS, else half the cores (README, "CPU threads").
+# CPU threads: ATLASGS_CPU_THREADS, else OMP_NUM_THREADS, else half the cores (docs/training.md, "CPU threads").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PATH="$PWD/.venv/bin:$PATH"
-OMP_NUM_THREADS=$(python -m atlasgs_ns.cpu_threads)  # torch, open3d and the BLAS alike
+OMP_NUM_THREADS=$(python -m atlasgs_ns.engine.cpu_threads)  # torch, open3d and the BLAS alike
 export OMP_NUM_THREADS
 # Only the deprecation notices that nerfstudio 1.1.5 and torch print on every start are hidden; every
 # other warning (the plugin's own: a missing prior folder, LPIPS unavailable, ...) is shown.

@@ -15,7 +15,7 @@ for path in (str(REPO_ROOT), str(TESTS_DIR)):
 
 from scene_factory import write_tiny_scene  # noqa: E402
 
-from atlasgs_ns.cpu_threads import apply_cpu_threads  # noqa: E402
+from atlasgs_ns.engine.cpu_threads import apply_cpu_threads  # noqa: E402
 
 apply_cpu_threads()  # the tests use the thread count training uses (README, "CPU threads")
 

@@ -20,7 +20,7 @@ from atlasgs_ns.atlanta import (
     PlaneEstimate, PlaneIndicators, PlaneInitConfig, PlaneInitWarning, estimate_planes, estimate_wall_directions,
     fit_plane_ransac, footprint_weights, indicator_structure_loss_3d, init_from_sfm, maybe_reinitialise,
     planes_to_normalised, plane_offset_loss_2d, planes_to_original, structure_loss_2d, structure_loss_3d,
-    vote_labels_from_observations, wall_direction_loss,
+    vote_labels_from_observations,
 )
 from atlasgs_ns.atlanta.frames import directions_to_original, points_to_normalised
 from atlasgs_ns.atlanta.ransac import open3d_available
@@ -572,17 +572,6 @@ def test_wall_directions_non_orthogonal_rotated(room):
         assert min(angle_deg(t, d) for d in found.directions) < 1.0
     np.testing.assert_allclose(np.abs(found.directions @ g.numpy()), 0.0, atol=1e-12)
     assert found.shares.sum() > 0.95
-    # the alignment term: zero on the exact walls, growing with the deviation inside its window
-    dirs = torch.tensor(found.directions)
-    base = wall_direction_loss(normals, probs, torch.tensor(truth))
-    assert float(base) < 1e-12
-    losses = []
-    for theta in [2.0, 6.0, 12.0]:
-        R = torch.tensor(rotation(g.numpy(), theta))
-        losses.append(float(wall_direction_loss(normals @ R.T, probs, dirs)))
-    assert 0 < losses[0] < losses[1] < losses[2]
-    assert float(wall_direction_loss(normals @ torch.tensor(rotation(g.numpy(), 25.0)).T, probs, dirs)) \
-        < losses[2]  # beyond the 15 degree window surfels are left alone
 
 
 # ------------------------------------------------------------------- real COLMAP points (synth scene)
@@ -603,6 +592,7 @@ def synth_scene(tmp_path_factory):
     return root, outputs, maps, planes
 
 
+@pytest.mark.slow
 def test_synth_scene_sfm_init_and_ceiling_from_gaussians(synth_scene):
     root, outputs, maps, gt = synth_scene
     md, scale, transform = outputs.metadata, float(outputs.dataparser_scale), outputs.dataparser_transform

@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 from torch._dynamo.utils import counters
 
-from atlasgs_ns.compiled import compiled, maybe_compiled
+from atlasgs_ns.render.compiled import compiled, maybe_compiled
 from atlasgs_ns.model.anchor_field import decode_surfels, init_anchor_params
 from atlasgs_ns.model.decoders import SurfelDecoders
 from atlasgs_ns.model.structure import structure_2d_total, structure_3d_total

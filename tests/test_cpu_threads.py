@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from atlasgs_ns.cpu_threads import apply_cpu_threads, cpu_thread_count, default_cpu_threads, effective_cpu_threads
+from atlasgs_ns.engine.cpu_threads import apply_cpu_threads, cpu_thread_count, default_cpu_threads, effective_cpu_threads
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -63,11 +63,11 @@ def test_a_cpu_pipeline_applies_the_setting(tiny_scene, tmp_path, monkeypatch, r
 def test_scripts_get_the_count_from_the_same_place():
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "ATLASGS_CPU_THREADS")}
     env["PYTHONPATH"] = str(REPO)
-    run = lambda **extra: subprocess.run([sys.executable, "-m", "atlasgs_ns.cpu_threads"], capture_output=True,
+    run = lambda **extra: subprocess.run([sys.executable, "-m", "atlasgs_ns.engine.cpu_threads"], capture_output=True,
                                          text=True, env={**env, **extra}, timeout=120)
     assert run().stdout.strip() == str(default_cpu_threads())
     assert run(ATLASGS_CPU_THREADS="3").stdout.strip() == "3"
     assert run(OMP_NUM_THREADS="5").stdout.strip() == "5"
     for script in ("scripts/demo.sh", "scripts/test.sh"):
         text = (REPO / script).read_text()
-        assert "python -m atlasgs_ns.cpu_threads)" in text and "export OMP_NUM_THREADS" in text, script
+        assert "python -m atlasgs_ns.engine.cpu_threads)" in text and "export OMP_NUM_THREADS" in text, script

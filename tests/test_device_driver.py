@@ -58,11 +58,11 @@ def test_quality_trains_the_alone_methods_first_then_the_variants_under_one_dead
 
 
 def test_pair_trains_each_method_alone_with_the_time_left():
-    result = _run("pair", "3000", "470", env={"METHODS": "splatfacto atlasgs atlasgs-compiled"})
+    result = _run("pair", "3000", "470", env={"METHODS": "splatfacto atlasgs atlasgs-eager"})
     assert result.returncode == 0, result.stderr
     commands = [c for c in _dry_commands(result.stdout) if "train_and_measure" in c]
     assert [re.search(r"--experiment-name (\S+)", c).group(1) for c in commands] == \
-        ["splatfacto", "atlasgs", "atlasgs-compiled"]
+        ["splatfacto", "atlasgs", "atlasgs-eager"]
     assert all("--max-num-iterations 3000" in c and "--data .device/scenes/full" in c for c in commands)
     limits = [int(m.group(1)) for c in _dry_commands(result.stdout) for m in [re.match(r"timeout (\d+):", c)] if m]
     assert limits[0] <= 465 and limits == sorted(limits, reverse=True)

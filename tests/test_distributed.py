@@ -18,8 +18,10 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from atlasgs_ns import distributed
+from atlasgs_ns.engine import distributed
 from test_model_training import _config
+
+pytestmark = pytest.mark.slow  # trains, exports, runs SfM or generates scenes
 
 STEPS = 90
 

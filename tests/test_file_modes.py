@@ -47,3 +47,16 @@ def test_generated_scene_folder_follows_the_umask(tmp_path, umask_027):
     assert _mode(summary.out_dir) == 0o750
     assert _mode(summary.out_dir / "scene.json") == 0o640
     assert "per ground-truth class (label of the GT face nearest to each point)" in summary.format()
+
+
+def test_atomic_write_replaces_or_refuses_and_leaves_no_temporary_file(tmp_path):
+    from atlasgs_ns.file_modes import replace_atomically
+
+    target = tmp_path / "sub" / "out.json"
+    replace_atomically(target, b"one")
+    replace_atomically(target, b"two")
+    assert target.read_bytes() == b"two"
+    with pytest.raises(FileExistsError, match="out.json: exists"):
+        replace_atomically(target, b"three", overwrite=False)
+    assert target.read_bytes() == b"two"
+    assert [p.name for p in target.parent.iterdir()] == ["out.json"]

@@ -93,23 +93,20 @@ def test_grown_anchors_start_with_the_scaling_of_their_level_cell():
     config = GrowthStrategy(grad_threshold=1e-3, levels=2, level_size_factor=4, interval=1)
     far = torch.tensor([[1.05, 0.05, 0.05], [2.05, 0.05, 0.05]])
 
-    def grow(level_scaling: bool):
+    def grow():
         p = init_anchor_params(torch.tensor([[0.05, 0.05, 0.05]]), voxel, 4, 4, offsets_per_anchor=2)
         stats = AnchorStatistics(1, k=2, device="cpu")
         stats.accumulate(torch.arange(2), torch.tensor([1.5e-3, 5e-3]), torch.ones(2, dtype=torch.bool),
                          torch.tensor([0]), torch.tensor([0.5]))
-        config.level_scaling = level_scaling
         refine_anchors(p, {}, stats, far, voxel, config, grow=True)
         return p
 
-    grown = grow(True)
+    grown = grow()
     # coarse level (0.4 m cells): anchors centred at x = 1.0 and 2.2 for both surfels; fine level (0.1 m cells,
     # threshold 2e-3): slot 1 only, whose 0.1 m cell (x = 2.05) is still free
     sizes = torch.exp(grown["scaling"][1:, 0]).tolist()
     assert sorted(round(x, 6) for x in sizes) == [0.1, 0.4, 0.4]
     assert torch.all(grown["scaling"][1:] == grown["scaling"][1:, :1])  # all five scalings of a row agree
-    flat = grow(False)
-    assert torch.allclose(torch.exp(flat["scaling"][1:]), torch.tensor(voxel))
     assert params["anchors"].shape[0] == 1
 
 

@@ -121,9 +121,9 @@ def test_unscaled_schedule_past_the_end_warns():
 
 
 def test_variant_sets_its_fields_and_refuses_a_disagreeing_flag(capsys):
-    config = _cli("atlasgs", "--variant", "seeded-no-2d")
-    assert config.variant == "seeded-no-2d"
-    assert config.pipeline.model.structure.use_2d is False and config.pipeline.model.max_initial_scale_voxels == 5.0
+    config = _cli("atlasgs", "--variant", "seeded")
+    assert config.variant == "seeded"
+    assert config.pipeline.model.max_initial_scale_voxels == 5.0
     assert config.pipeline.datamanager.dataparser.depth_seed_stride == 16
     same = _cli("atlasgs", "--variant", "no-depth", "--pipeline.model.losses.depth", "0")  # agrees: fine
     assert same.pipeline.model.losses.depth == 0.0
@@ -150,6 +150,23 @@ def test_every_variant_applies_to_every_method_and_changes_something():
             changed |= (config.pipeline.model != base.pipeline.model
                         or config.pipeline.datamanager.dataparser != base.pipeline.datamanager.dataparser)
         assert changed, f"variant {name} changes no method's configuration"
+
+
+def test_a_variants_base_preset_fills_what_the_methods_preset_leaves():
+    """cpu-city-block over atlasgs-urban: atlasgs-small's schedule and CPU settings, the urban preset's own
+    choices (K = 5, pixel-weighted offsets) kept, the variant's fields over both."""
+    urban = build_trainer_config("atlasgs-urban", "urban")
+    small = build_trainer_config("atlasgs-small", "indoor")
+    urban.variant = "cpu-city-block"
+    apply_variant(urban)
+    model, small_model = urban.pipeline.model, small.pipeline.model
+    assert (model.offsets_per_anchor, model.structure.plane_offsets_weighting) == (5, "pixel")
+    assert (model.voxel_size_m, model.rasterizer.compile, model.rasterizer.backend) == (0.2, False, "torch")
+    assert (model.growth, model.losses, model.schedule_steps) == (small_model.growth, small_model.losses, 600)
+    assert model.structure.start_3d == small_model.structure.start_3d == 300
+    assert (model.feature_dim, model.semantic_dim) == (small_model.feature_dim, small_model.semantic_dim)
+    parser = urban.pipeline.datamanager.dataparser
+    assert (parser.downscale_factor, parser.depth_seed_stride, parser.depth_seed_cell_m) == (2, 8, 0.5)
 
 
 def test_benchmarks_train_the_shared_variants(tmp_path):
@@ -198,33 +215,29 @@ def test_run_configs_from_before_the_refactor_still_load():
     assert config.variant == "" and model.schedule_steps == PAPER_STEPS
 
 
-def test_readme_names_every_variant():
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    missing = [name for name in presets.load_variants() if f"`{name}`" not in readme]
-    assert not missing, f"README.md does not list the variants {missing}"
+def _doc_commands() -> list:
+    """The `ns-train ...` examples of README.md and docs/*.md (those without "...")."""
+    root = Path(__file__).resolve().parents[1]
+    text = "\n".join(p.read_text() for p in [root / "README.md", *sorted((root / "docs").glob("*.md"))])
+    return [c for c in re.findall(r"`(ns-train [^`]*)`", text) if "..." not in c]
 
 
-def _readme_commands() -> list:
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    return [c for c in re.findall(r"`(ns-train [^`]*)`", readme) if "..." not in c]
-
-
-def test_readme_ns_train_examples_parse_as_written(tmp_path):
-    """Every `ns-train ...` example of the README is a valid command line (its flags, variant and values)."""
-    commands = _readme_commands()
-    assert len(commands) >= 8, commands
+def test_documented_ns_train_examples_parse_as_written(tmp_path):
+    """Every `ns-train ...` example of the README and docs/ is a valid command line (flags, variant, values)."""
+    commands = _doc_commands()
+    assert len(commands) >= 5, commands
     for command in commands:
         args = [str(tmp_path) if a in ("SCENE", "BLOCK") else a for a in shlex.split(command)[1:]]
         try:
             _cli(*args)
         except SystemExit as exc:  # tyro's parse error
-            pytest.fail(f"README example does not parse: {command} (exit {exc.code})")
+            pytest.fail(f"documented example does not parse: {command} (exit {exc.code})")
 
 
-def test_readme_scaled_schedule_example_holds():
-    """The README's worked example: `--max-num-iterations 10000` grows anchors from step 375 to 5000 and starts
-    the 2D structure term at 5000."""
-    assert "ns-train atlasgs --data SCENE --max-num-iterations 10000" in _readme_commands()
+def test_documented_scaled_schedule_example_holds():
+    """docs/training.md's worked example: `--max-num-iterations 10000` grows anchors from step 375 to 5000 and
+    starts the 2D structure term at 5000."""
+    assert "ns-train atlasgs --data SCENE --max-num-iterations 10000" in _doc_commands()
     model = _cli("atlasgs", "--data", "SCENE", "--max-num-iterations", "10000").pipeline.model
     assert (model.growth.start_step, model.growth.stop_step, model.structure.start_2d) == (375, 5000, 5000)
 

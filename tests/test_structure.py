@@ -837,28 +837,3 @@ def test_structure_table_names_a_missing_file(tmp_path, capsys):
 
     assert structure_table.main([f"x={tmp_path / 'none.json'}"]) == 2
     assert "none.json: no such file" in capsys.readouterr().err
-
-
-def test_wall_directions_from_segments_recomputes_the_direction_record():
-    """benchmarks/wall_directions_from_segments.py: the directions of a stored structure.json recomputed from its
-    segments: with squaring off the stored record comes back; with the defaults the 3 m^2 side 5 deg off square to
-    its building's 50 m^2 facade is set square to it and its segment points to that direction."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    import wall_directions_from_segments as wd
-
-    def segment(azimuth_deg: float, area: float, group: int) -> dict:
-        a = math.radians(azimuth_deg)
-        return {"normal": [math.cos(a), math.sin(a), 0.0], "offset": 0.0, "inlier_area_m2": area, "rms_m": 0.05,
-                "num_cells": 10, "group": group, "direction_index": 0}
-
-    stored = {"gravity": [0.0, 0.0, 1.0], "fit": {"direction_merge_deg": 3.0, "group_merge_deg": 1.0},
-              "wall_segments": [segment(20.0, 50.0, 0), segment(115.0, 3.0, 0), segment(60.0, 5.0, 1)]}
-    off = wd.recomputed(stored, {"square_deg": 0.0})
-    assert sorted(d["azimuth_deg"] for d in off["wall_directions"]) == pytest.approx([20.0, 60.0, 115.0])
-    new = wd.recomputed(stored, {})
-    side = new["wall_directions"][new["wall_segments"][1]["direction_index"]]
-    assert side["azimuth_deg"] == pytest.approx(110.0) and side["squared"]
-    assert side["fitted_azimuth_deg"] == pytest.approx(115.0)
-    assert stored["wall_segments"][1]["direction_index"] == 0  # the input is left as it was
-    with pytest.raises(SystemExit, match="none.json: no such file"):
-        wd.main(["--export", "x", "none.json", "scene"])

@@ -1,5 +1,4 @@
-"""Dominant horizontal wall directions (the Atlanta frames) from wall surfels, and an optional
-alignment term pulling wall normals onto the nearest dominant direction.
+"""Dominant horizontal wall directions (the Atlanta frames) from wall surfels.
 
 A direction is a horizontal unit wall *normal* d (sign-free: d and -d are the same wall direction),
 reported as a vector in the model frame and as an angle in [0, 180) degrees in a horizontal basis
@@ -13,12 +12,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 import torch
-from jaxtyping import Float
-from torch import Tensor
 
 WALL = 1
 
@@ -140,28 +136,3 @@ def estimate_wall_directions(
     directions = directions_from_angles_deg(angles, basis)
     return WallDirections(directions=directions, angles_deg=angles, shares=np.array([s for _, s in found]),
                           basis=basis)
-
-
-def wall_direction_loss(
-    normals: Float[Tensor, "N 3"],
-    probs: Float[Tensor, "N 4"],
-    directions: Float[Tensor, "K 3"],
-    *,
-    max_angle_deg: float = 15.0,
-) -> Tensor:
-    """Optional term: wall surfels (argmax wall) whose normal lies within max_angle_deg of a dominant
-    direction get p_wall * (1 - |n.d_k|) for the nearest one; others (non-Atlanta walls, curved
-    surfaces) are left alone. Mean over the N surfels; probs and directions are treated as constants."""
-    zero = normals.sum() * 0.0
-    if directions.numel() == 0 or normals.shape[0] == 0:
-        return zero
-    p = probs.detach()
-    best = (normals @ directions.detach().to(normals).T).abs().max(dim=1).values
-    use = (p.argmax(-1) == WALL) & (best.detach() >= math.cos(math.radians(max_angle_deg)))
-    return torch.where(use, p[:, WALL] * (1.0 - best), zero).sum() / normals.shape[0]
-
-
-def to_tensor(directions: WallDirections, like: Optional[Tensor] = None) -> Tensor:
-    """[K, 3] directions as a tensor on like's device and dtype (float32 CPU without `like`)."""
-    t = torch.as_tensor(directions.directions, dtype=torch.float32)
-    return t if like is None else t.to(like)

@@ -71,7 +71,7 @@ def _save_side_by_side(path: Path, gt, rgb, accumulation) -> None:
 def setup_trainer(ns_train_args: List[str], save_config: bool):
     """(config, set-up Trainer) from an ordinary `ns-train` command line, as ns-train builds them for one
     process, with LPIPS made lazy (nothing here can download its weights)."""
-    from atlasgs_ns.bench.offline import make_lpips_lazy
+    from atlasgs_ns.engine.splatfacto_offline import make_lpips_lazy
 
     make_lpips_lazy()
     import tyro

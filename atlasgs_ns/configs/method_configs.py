@@ -28,9 +28,8 @@ def optimizers(max_steps: int) -> dict:
         "opacity_mlp": _adam(0.002, 0.00002, max_steps),
         "covariance_mlp": _adam(0.004, 0.004, max_steps),
         "color_mlp": _adam(0.008, 0.00005, max_steps),
-        # constant, as the semantic features: decayed to 0.0001 over a 600-step run the decoder stops learning
-        # before the field fits the furniture of late-grown anchors (small scene, model seed 1: rendered
-        # furniture recall 89.8 % on the training views, 95.8 % constant; pseudo-labels 96.9 %)
+        # constant, as the semantic features: decayed over a short run the decoder stops learning before the
+        # field fits the classes of late-grown anchors
         "semantic_mlp": _adam(0.004, None, max_steps),
         "plane_indicators": _adam(1e-4, None, max_steps),
     }

@@ -4,7 +4,8 @@ A preset (one per method) lists only what differs from the dataclass defaults (t
 leaf with its reason in `_why`. Its sections are named after the config they fill: `trainer`
 (AtlasGSTrainerConfig), `machine` (MachineConfig), `model` (AtlasGSModelConfig, nested dataclasses as
 nested objects) and `dataparser` (AtlasGSDataParserConfig). A variant (variants.json) is a named overlay
-of `model` and `dataparser` fields applied on top of any method's preset: `ns-train METHOD --variant NAME`.
+of `model` and `dataparser` fields applied on top of any method's preset: `ns-train METHOD --variant NAME`;
+a variant with a `base` preset also takes that preset's settings wherever the method's own preset sets nothing.
 """
 
 from __future__ import annotations
@@ -12,13 +13,10 @@ from __future__ import annotations
 import dataclasses
 import json
 from importlib import resources
-from typing import TYPE_CHECKING, Any, Dict, Iterator, List, Tuple
+from typing import Any, Dict, Iterator, List, Tuple
 
 from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
 from atlasgs_ns.model.atlasgs_model import AtlasGSModelConfig
-
-if TYPE_CHECKING:
-    from atlasgs_ns.engine.trainer import AtlasGSTrainerConfig
 
 PRESET_SECTIONS = ("trainer", "machine", "model", "dataparser")
 VARIANT_SECTIONS = ("model", "dataparser")
@@ -83,7 +81,8 @@ def load_preset(name: str) -> Dict[str, Any]:
 
 
 def load_variants() -> Dict[str, Dict[str, Any]]:
-    """name -> {"about": text, "model": {...}, "dataparser": {...}} from atlasgs_ns/presets/variants.json."""
+    """name -> {"base": preset name (optional), "model": {...}, "dataparser": {...}} from
+    atlasgs_ns/presets/variants.json (the "about" text checked and dropped)."""
     data = _read("variants.json")
     data.pop("_comment", None)
     variants = {}
@@ -92,9 +91,35 @@ def load_variants() -> Dict[str, Dict[str, Any]]:
         variant = dict(variant)
         if not str(variant.pop("about", "")).strip():
             raise PresetError(f"{where}: needs an 'about' text")
+        base = variant.pop("base", None)
         _check_sections(variant, VARIANT_SECTIONS, where)
+        if base is not None:
+            load_preset(str(base))  # an unknown base preset fails here, naming its file
+            variant["base"] = str(base)
         variants[name] = variant
     return variants
+
+
+def _set_path(tree: Dict[str, Any], path: str, value: Any) -> None:
+    *parents, leaf = path.split(".")
+    for key in parents:
+        tree = tree.setdefault(key, {})
+    tree[leaf] = value
+
+
+def variant_overlay(variant: Dict[str, Any], method_name: str) -> Dict[str, Dict[str, Any]]:
+    """The `model` / `dataparser` fields `variant` sets over `method_name`'s preset: its `base` preset's
+    settings of those sections that the method's preset does not set, then the variant's own fields."""
+    overlay: Dict[str, Dict[str, Any]] = {}
+    if "base" in variant:
+        own = {path for path, _ in leaf_paths(load_preset(method_name))}
+        base = {k: v for k, v in load_preset(variant["base"]).items() if k in VARIANT_SECTIONS}
+        for path, value in leaf_paths(base):
+            if path not in own:
+                _set_path(overlay, path, value)
+    for path, value in leaf_paths({k: v for k, v in variant.items() if k in VARIANT_SECTIONS}):
+        _set_path(overlay, path, value)
+    return overlay
 
 
 def apply_overrides(config: Any, overrides: Dict[str, Any], where: str = "config") -> Any:
@@ -137,16 +162,17 @@ def preset_model_and_dataparser(method_name: str) -> Tuple[AtlasGSModelConfig, A
     return model, dataparser
 
 
-def apply_variant(config: "AtlasGSTrainerConfig") -> None:
+def apply_variant(config: Any) -> None:
     """Applies variant `config.variant` (atlasgs_ns/presets/variants.json) over the model and dataparser
-    configs. A field the command line changed from the preset to a value other than the variant's is an
+    configs of `config` (an AtlasGSTrainerConfig: method_name, variant, pipeline). A field the command line changed from the preset to a value other than the variant's is an
     error naming both, so neither silently wins."""
     variants = load_variants()
     if config.variant not in variants:
         raise PresetError(f"--variant {config.variant!r}: unknown; atlasgs_ns/presets/variants.json has "
                           f"{', '.join(sorted(variants))}")
-    overlay = variants[config.variant]
-    model, dataparser = preset_model_and_dataparser(config.method_name or "atlasgs")
+    method_name = config.method_name or "atlasgs"
+    overlay = variant_overlay(variants[config.variant], method_name)
+    model, dataparser = preset_model_and_dataparser(method_name)
     targets = {"model": (config.pipeline.model, model),
                "dataparser": (config.pipeline.datamanager.dataparser, dataparser)}
     conflicts = []

@@ -13,7 +13,7 @@ import torch
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager, FullImageDatamanagerConfig
 
-from atlasgs_ns import distributed
+from atlasgs_ns.engine import distributed
 from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
 from atlasgs_ns.data.dataset import AtlasGSDataset
 from atlasgs_ns.model.cameras import HOST_IMAGE_SIZE

@@ -37,7 +37,7 @@ anchors are not seeded from them (depth_seed_stride 0)."""
 
 @dataclass
 class AtlasGSDataParserConfig(DataParserConfig):
-    """Reads a scene folder laid out as in the atlasgs_ns scene contract (README)."""
+    """Reads a scene folder laid out as in the atlasgs_ns scene contract (docs/data.md)."""
 
     _target: Type = field(default_factory=lambda: AtlasGSDataParser)
     data: Path = Path()

@@ -1,7 +1,7 @@
 """nerfstudio Trainer and pipeline for atlasgs that train data-parallel without DistributedDataParallel.
 
 nerfstudio launches `--machine.num-devices N` as N processes (one per GPU) and builds this trainer in
-each; atlasgs_ns.distributed says why DDP cannot follow a growing anchor set and what is done instead.
+each; atlasgs_ns.engine.distributed says why DDP cannot follow a growing anchor set and what is done instead.
 In one process both classes behave exactly like nerfstudio's.
 """
 
@@ -17,14 +17,14 @@ from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from atlasgs_ns import distributed
+from atlasgs_ns.engine import distributed
 from atlasgs_ns.configs.presets import PresetError, apply_variant, preset_model_and_dataparser
-from atlasgs_ns.cpu_threads import apply_cpu_threads
+from atlasgs_ns.engine.cpu_threads import apply_cpu_threads
 from atlasgs_ns.data import contract
 from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig, skip_folders
 from atlasgs_ns.model.atlasgs_model import AtlasGSModelConfig
 from atlasgs_ns.model.schedule import changed_fields, scale_schedule, starts_past_end
-from atlasgs_ns.user_errors import exit_on_user_error
+from atlasgs_ns.engine.user_errors import exit_on_user_error
 
 _CHECKED_CONFIGS: Set[int] = set()  # id() of configs whose scene print_to_terminal already checked
 
@@ -37,7 +37,7 @@ class AtlasGSPipelineConfig(VanillaPipelineConfig):
 class AtlasGSPipeline(VanillaPipeline):
     """VanillaPipeline without the DDP wrapper (gradients are averaged by AtlasGSTrainer instead).
 
-    On the CPU it also sets torch's thread count (atlasgs_ns.cpu_threads: `ATLASGS_CPU_THREADS`)."""
+    On the CPU it also sets torch's thread count (atlasgs_ns.engine.cpu_threads: `ATLASGS_CPU_THREADS`)."""
 
     def __init__(self, config, device, test_mode="val", world_size: int = 1, local_rank: int = 0, grad_scaler=None):
         if str(device).startswith("cpu"):
@@ -53,13 +53,13 @@ class AtlasGSTrainerConfig(TrainerConfig):
 
     _target: Type = field(default_factory=lambda: AtlasGSTrainer)
     variant: str = ""
-    """A named configuration of atlasgs_ns/presets/variants.json applied over the method's preset (the
-    benchmarks' ablations, e.g. `--variant no-2d`); "" = the preset alone."""
+    """A named configuration of atlasgs_ns/presets/variants.json applied over the method's preset (an
+    ablation such as `--variant no-2d`, or a recipe); "" = the preset alone."""
     lr_decay_steps: Optional[int] = None
     """Length (steps) over which the learning rates decay to their final values. None: --max-num-iterations,
     so a run of any length ends at the final rates. A larger value keeps the rates of the start of that longer
-    schedule: the 600-step CPU recipe of a city block needs 40000 (decaying over 600 steps, the block's surfels
-    stop fitting before growth and the structure terms start: test PSNR 11.3 against 23.6 dB, BENCHMARKS.md)."""
+    schedule: the 600-step CPU recipe of a city block uses 40000, because decayed over 600 steps the block's
+    surfels stop fitting before growth and the structure terms start."""
 
     def __post_init__(self) -> None:
         # tyro builds this config from the command line through __init__, so a variant and a changed

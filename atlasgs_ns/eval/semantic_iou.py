@@ -10,7 +10,6 @@ truth are ignored; so are pixels the render did not cover (accumulation < 0.5).
 from __future__ import annotations
 
 import json
-import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +19,7 @@ import numpy as np
 
 from atlasgs_ns.data import contract
 from atlasgs_ns.data.resize import resize_labels
+from atlasgs_ns.file_modes import replace_atomically
 
 REPORTED = {"wall": 1, "floor": 2, "ceiling": 3}
 
@@ -117,10 +117,7 @@ def main(argv=None) -> int:
     for source, row in table.items():
         print(f"{source:<14} {row['wall']:6.2f} {row['floor']:6.2f} {row['ceiling']:7.2f} {row['mean']:6.2f}")
     if args.output is not None:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.output.with_name(f".{args.output.name}.tmp")
-        tmp.write_text(json.dumps(table, indent=2))
-        os.replace(tmp, args.output)
+        replace_atomically(args.output, json.dumps(table, indent=2).encode("utf-8"))
     return 0
 
 

@@ -1,5 +1,5 @@
-"""Ground truth of a scene's structure: gt/planes.json (the generator's format, README "Structure ground
-truth") and, where it lists no wall segments, walls recovered from gt/mesh.ply and gt/face_labels.npy."""
+"""Ground truth of a scene's structure: gt/planes.json (the generator's format, docs/interfaces.md) and,
+where it lists no wall segments, walls recovered from gt/mesh.ply and gt/face_labels.npy."""
 
 from __future__ import annotations
 

@@ -102,7 +102,7 @@ class ExportAtlasGSMesh:
 
     def main(self) -> None:
         from atlasgs_ns.data.contract import SceneDataError
-        from atlasgs_ns.user_errors import exit_on_user_error
+        from atlasgs_ns.engine.user_errors import exit_on_user_error
 
         with exit_on_user_error("ns-export atlasgs-mesh", (RunConfigError, SceneDataError, FileExistsError,
                                                            StructureError, ExportSettingsError)):
@@ -125,7 +125,7 @@ class ExportAtlasGSMesh:
         if self.snap_to_planes and not self.semantic_mesh:
             raise StructureError("--snap-to-planes needs the semantic mesh's fitted planes; drop --semantic-mesh False")
         read_run_config(self.load_config)  # a clear error naming the file, before nerfstudio's YAML traceback
-        from atlasgs_ns.bench.offline import make_lpips_lazy
+        from atlasgs_ns.engine.splatfacto_offline import make_lpips_lazy
 
         make_lpips_lazy()  # splatfacto builds LPIPS (a download) on load; exporting never uses it
         _, pipeline, _, _ = eval_setup(self.load_config, test_mode="inference")

@@ -9,7 +9,7 @@ import torch
 from jaxtyping import Bool, Float, Int
 from torch import Tensor, nn
 
-from atlasgs_ns.compiled import maybe_compiled
+from atlasgs_ns.render.compiled import maybe_compiled
 from atlasgs_ns.model.decoders import SurfelDecoders
 
 

@@ -1,5 +1,5 @@
 """Anchor growing and pruning (the Scaffold-GS multi-level scheme, paper appendix thresholds); driven by
-model/growth_strategy.py, whose GrowthStrategy holds the thresholds.
+model/growth_strategy.py, whose GrowthStrategy holds the thresholds (`GrowthThresholds` here).
 
 Statistics are accumulated per surfel slot (anchor * K + k) and per anchor between refinements:
 - the screen-space positional gradient norm of each rendered surfel (densification signal);
@@ -9,7 +9,7 @@ Statistics are accumulated per surfel slot (anchor * K + k) and per anchor betwe
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Dict, Tuple
+from typing import Dict, Protocol, Tuple
 
 import torch
 from jaxtyping import Float, Int
@@ -19,8 +19,17 @@ from atlasgs_ns.model.anchor_field import new_anchor_rows
 from atlasgs_ns.model.optimizer_ops import append_rows, keep_rows
 from atlasgs_ns.model.voxel_grid import occupied_mask, voxel_keys
 
-if TYPE_CHECKING:  # the strategy calls these functions with itself as their configuration
-    from atlasgs_ns.model.growth_strategy import GrowthStrategy
+
+class GrowthThresholds(Protocol):
+    """What these functions read of their configuration (the strategy passes itself)."""
+
+    grad_threshold: float
+    interval: int
+    min_opacity: float
+    levels: int
+    level_size_factor: int
+    min_visible_fraction: float
+    max_anchors: int
 
 
 class AnchorStatistics:
@@ -64,13 +73,13 @@ class AnchorStatistics:
         self.steps = 0
 
 
-def min_visible_count(config: GrowthStrategy) -> float:
+def min_visible_count(config: GrowthThresholds) -> float:
     return max(1.0, config.min_visible_fraction * config.interval)
 
 
 @torch.no_grad()
 def grow_candidates(params: nn.ParameterDict, stats: AnchorStatistics, surfel_positions: Float[Tensor, "AK 3"],
-                    voxel_size: float, config: GrowthStrategy) -> Tuple[Tensor, Tensor, Tensor]:
+                    voxel_size: float, config: GrowthThresholds) -> Tuple[Tensor, Tensor, Tensor]:
     """New anchor positions [B,3], the index of the anchor each grows from [B] and the cell size of the
     level that grew it [B] (its initial scaling, as in Scaffold-GS: coarse cells start with large surfels)."""
     min_count = min_visible_count(config)
@@ -107,7 +116,7 @@ def _unique_first(keys: Tensor) -> Tuple[Tensor, Tensor]:
 
 
 @torch.no_grad()
-def prune_mask(stats: AnchorStatistics, config: GrowthStrategy) -> Tensor:
+def prune_mask(stats: AnchorStatistics, config: GrowthThresholds) -> Tensor:
     """[A] True for anchors to remove: seen often enough and all K opacities below the threshold."""
     judged = stats.anchor_count >= min_visible_count(config)
     mean_max_opacity = stats.opacity_sum / stats.anchor_count.clamp_min(1.0)
@@ -116,7 +125,7 @@ def prune_mask(stats: AnchorStatistics, config: GrowthStrategy) -> Tensor:
 
 @torch.no_grad()
 def refine_anchors(params: nn.ParameterDict, optimizers: Dict[str, torch.optim.Optimizer], stats: AnchorStatistics,
-                   surfel_positions: Float[Tensor, "AK 3"], voxel_size: float, config: GrowthStrategy,
+                   surfel_positions: Float[Tensor, "AK 3"], voxel_size: float, config: GrowthThresholds,
                    grow: bool) -> Dict[str, int]:
     """Grows (if `grow`) then prunes anchors in place; returns counts.
 
@@ -130,7 +139,7 @@ def refine_anchors(params: nn.ParameterDict, optimizers: Dict[str, torch.optim.O
         room = max(0, config.max_anchors - params["anchors"].shape[0])
         positions, parents, sizes = positions[:room], parents[:room], sizes[:room]
         if positions.shape[0] > 0:
-            rows = new_anchor_rows(positions, params, sizes if config.level_scaling else voxel_size)
+            rows = new_anchor_rows(positions, params, sizes)  # the scaling of the level cell that grew them
             rows["geometry_features"] = params["geometry_features"].data[parents].clone()
             rows["semantic_features"] = params["semantic_features"].data[parents].clone()
             append_rows(params, optimizers, rows)

@@ -14,7 +14,7 @@ from nerfstudio.models.base_model import Model, ModelConfig
 from pytorch_msssim import SSIM
 from torch import Tensor, nn
 
-from atlasgs_ns import distributed
+from atlasgs_ns.engine import distributed
 from atlasgs_ns.data.contract import resolve_scene_kind
 from atlasgs_ns.data.scene_metadata import scene_metadata
 from atlasgs_ns.model import losses
@@ -40,8 +40,8 @@ class LossWeights:
     ssim_lambda: float = 0.2
     depth: float = 10.0
     """40 times the paper's 0.25: the paper sums the squared residual over the pixels, ours is the mean of the
-    relative residual, so its 0.25 is a far weaker term here; measured best at 10 of 0.25, 2.5 and 10 (BENCHMARKS.md,
-    "Monocular depth prior")."""
+    relative residual (against the fixed SfM-aligned target, losses.mono_depth_loss), so 0.25 is a far weaker
+    term here."""
     depth_start: int = 0
     depth_norm: Literal["l2", "l1"] = "l2"
     """Penalty on the relative residual of the aligned depth prior (l2: squared, l1: absolute)."""
@@ -70,8 +70,9 @@ class AtlasGSModelConfig(ModelConfig):
     feature_dim: int = 32
     semantic_dim: int = 32
     mlp_width: int = 32
-    max_initial_scale_voxels: float = 0.0
-    """Cap the initial anchor scaling (neighbour spacing) at this many voxels; 0 = no cap (Scaffold-GS)."""
+    max_initial_scale_voxels: float = 3.0
+    """Cap the initial anchor scaling (neighbour spacing) at this many voxels (beyond the paper; 0 = no cap, as
+    Scaffold-GS): where SfM is sparse, on textureless walls, the spacing would start metre-sized surfels."""
     schedule_steps: int = PAPER_STEPS
     """The training length the step fields of growth, losses and structure are written for (the defaults:
     the paper's 40k schedule). `ns-train --max-num-iterations N` scales them to N (model/schedule.py),
@@ -216,7 +217,7 @@ class AtlasGSModel(Model):
         semantic_probs = torch.softmax(surfels.semantic_logits, dim=-1)
         planes = self._depth_active()
         colors, full_background = surfels.colors, background
-        if planes:  # blended per pixel with the colours: sum_i w_i r_i and sum_i w_i q_i
+        if planes:  # blended per pixel with the colours: sum_i w_i r_i (and sum_i w_i q_i, see PLANE_CHANNELS)
             colors = torch.cat([colors, surfel_inverse_depth_planes(surfels.means, surfels.quats, cam.viewmat, cam.K)], -1)
             full_background = torch.cat([background, background.new_zeros(PLANE_CHANNELS)])
         out = rasterize_surfels(
@@ -279,7 +280,7 @@ class AtlasGSModel(Model):
         surfels = decode_surfels(self.anchor_params, self.decoders, centre)
         probs = torch.softmax(surfels.semantic_logits, dim=-1)
         optimizer = self.optimizers.get("plane_indicators")
-        report = self.structure.reinitialise(surfels.means, surfels.quats, probs, optimizer)
+        report = self.structure.reinitialise(surfels.means, probs, optimizer)
         if distributed.world_size() > 1:  # rank 0's estimate wins (RANSAC may differ between ranks)
             planes = self.structure.planes
             distributed.broadcast_(list(planes.parameters()) + list(planes.buffers()))

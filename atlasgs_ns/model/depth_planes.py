@@ -3,9 +3,8 @@
 A surfel's ray-splat depth at pixel P is z(P) = (n . mu) / (n . K^-1 P) for its centre mu and normal n
 (camera frame), so 1 / z(P) = r . P with r = K^-T n / (n . mu). The rasterizer computes the same planes
 from its ray transforms, but there the derivative of z(P) with respect to the orientation grows with the
-pixel's distance from the centre and with 1 / cos^2 of the viewing angle: on a trained model it made the
-depth loss's gradient on the covariance decoder thousands of times that of the photometric loss, so the
-loss turned surfels instead of moving them (BENCHMARKS.md, "Monocular depth prior"). Here n is detached:
+pixel's distance from the centre and with 1 / cos^2 of the viewing angle, so the depth loss would turn
+surfels instead of moving them. Here n is detached:
 the depth prior moves centres along their normals and fades or keeps surfels through their blending
 weights; orientation stays the business of the normal prior and the photometric loss.
 """
@@ -16,7 +15,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-from atlasgs_ns.device_values import small_constant
+from atlasgs_ns.render.device_values import small_constant
 from atlasgs_ns.render.projection import inverse_depth_square_coeffs, quat_to_rotmat
 
 MIN_GRAZING_COS = 0.05
@@ -24,7 +23,9 @@ MIN_GRAZING_COS = 0.05
 centre) get the fronto-parallel plane through their centre: their exact plane meets the pixel rays
 anywhere, and its inverse depth divides by almost zero."""
 
-PLANE_CHANNELS = 9  # r (3) and its square coefficients (6)
+PLANE_CHANNELS = 9
+"""r (3), what the depth loss uses, and its square coefficients (6), blended but unused: leaving them out changes
+the compositor's float sums, so it waits for a change that may move the training reference."""
 
 
 def surfel_inverse_depth_planes(

@@ -19,8 +19,8 @@ import torch
 from jaxtyping import Float
 from torch import Tensor, nn
 
-from atlasgs_ns import distributed
-from atlasgs_ns.device_values import small_constant
+from atlasgs_ns.engine import distributed
+from atlasgs_ns.render.device_values import small_constant
 from atlasgs_ns.model.anchor_field import Surfels
 from atlasgs_ns.model.anchor_growth import AnchorStatistics, refine_anchors
 from atlasgs_ns.render.types import SurfelRenderOutput
@@ -61,8 +61,6 @@ class GrowthStrategy:
     0.8 * 0.5 of its check interval). Statistics of rows not yet judged keep accumulating across
     refinements, so surfels seen from few views are judged too, just later."""
     max_anchors: int = 2_000_000
-    level_scaling: bool = True
-    """New anchors start with the scaling of the level cell that grew them (Scaffold-GS); False = one voxel."""
 
     def initialize_state(self, num_anchors: int, k: int, device="cpu") -> GrowthState:
         return GrowthState(AnchorStatistics(num_anchors, k, device))

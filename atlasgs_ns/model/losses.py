@@ -10,6 +10,8 @@ import torch.nn.functional as F
 from jaxtyping import Bool, Float
 from torch import Tensor
 
+from atlasgs_ns.render.compiled import compiled as compile_once
+
 
 def photometric_loss(pred: Float[Tensor, "H W 3"], gt: Float[Tensor, "H W 3"], ssim_module, ssim_lambda: float) -> Tensor:
     """(1 - lambda) L1 + lambda (1 - SSIM), as in 3DGS."""
@@ -156,9 +158,9 @@ def semantic_loss(
 
 
 def loss_functions(compiled: bool = False) -> SimpleNamespace:
-    """The image-space losses, optionally wrapped in torch.compile (shapes are fixed per image size)."""
+    """The image-space losses, optionally through torch.compile (static: shapes are fixed per image size)."""
     fns = {f.__name__: f for f in (photometric_loss, mono_depth_loss, normal_prior_loss, semantic_loss,
                                    normal_consistency_loss)}
     if compiled:
-        fns = {name: torch.compile(f, dynamic=False) for name, f in fns.items()}
+        fns = {name: compile_once(f, dynamic=False) for name, f in fns.items()}
     return SimpleNamespace(**fns)

@@ -17,8 +17,7 @@ from atlasgs_ns.atlanta.frames import planes_to_original
 from atlasgs_ns.atlanta.init import PlaneInitConfig, init_from_sfm, maybe_reinitialise
 from atlasgs_ns.atlanta.losses import footprint_weights, plane_offset_loss_2d, structure_loss_2d, structure_loss_3d
 from atlasgs_ns.atlanta.planes import PlaneIndicators
-from atlasgs_ns.atlanta.wall_directions import estimate_wall_directions, to_tensor, wall_direction_loss
-from atlasgs_ns.compiled import maybe_compiled
+from atlasgs_ns.render.compiled import maybe_compiled
 from atlasgs_ns.data.scene_metadata import SceneMetadata
 from atlasgs_ns.render.depth_normals import depth_to_points
 from atlasgs_ns.render.projection import quat_to_rotmat
@@ -39,19 +38,14 @@ class StructureConfig:
     plane_offsets_from: Literal["render", "surfels"] = "render"
     """What the floor and ceiling offsets learn from. "surfels" (paper eq. 7): L_3D's plane terms move the
     offsets and the surfels alike, so the offsets settle on the median of all floor / ceiling surfels,
-    the occluded ones under the rendered surface included (measured: 0.6 to 1.8 cm below the rendered
-    floor and 3 to 4 cm above the rendered ceiling on the small scene). "render" (beyond the paper): the
+    the occluded ones under the rendered surface included. "render" (beyond the paper): the
     offsets learn from the same plane terms on the training view's rendered surface (depth and gravity
     detached), and L_3D pulls the surfels onto them with the offsets detached."""
     plane_offsets_weighting: Literal["area", "pixel"] = "area"
     """With plane_offsets_from="render": "area" weights each pixel of a view by the floor / ceiling area it
     covers (its squared distance from the camera), so the offsets settle on the area-weighted median height of
     the rendered floor and ceiling, as a plane fitted to the mesh does; "pixel" counts pixels, which gives the
-    parts near the cameras most of the say. Small scene, model seed 1 (600 steps): the ceiling indicator -2.33 cm
-    ("pixel"; the rendered ceiling's pixel median -2.16, its footprint-weighted median -1.02) against -1.79 ("area");
-    rotated world -2.01 against -1.71. atlasgs-urban keeps "pixel" (its preset gives the figures)."""
-    wall_direction_weight: float = 0.0
-    """Beyond the paper: pull wall surfels onto the estimated dominant wall directions (0 = off)."""
+    parts near the cameras most of the say (atlasgs-urban's preset says why it counts pixels)."""
     init: PlaneInitConfig = field(default_factory=PlaneInitConfig)
 
 
@@ -85,7 +79,6 @@ class StructureTerms:
         self.scale = scene.dataparser_scale
         self.transform = scene.dataparser_transform
         self.camera_centres = scene.camera_centres.float()
-        self.wall_directions: Optional[Tensor] = None
         self.last_report: Dict = {}
 
     def active_3d(self, step: int) -> bool:
@@ -99,20 +92,14 @@ class StructureTerms:
             self.config.reinit_every, 1) == 0
 
     @torch.no_grad()
-    def reinitialise(self, means: Tensor, quats: Tensor, probs: Tensor,
+    def reinitialise(self, means: Tensor, probs: Tensor,
                      optimizer: Optional[torch.optim.Optimizer]) -> Dict:
-        """Paper appendix: re-initialise from the semantic Gaussians when they disagree; then report the
-        dominant wall directions (beyond the paper)."""
+        """Paper appendix: re-initialise from the semantic Gaussians when they disagree."""
         centres = None if self.camera_centres is None else self.camera_centres.cpu().numpy()
         report = maybe_reinitialise(self.planes, means.cpu(), probs.cpu(), centres, scale=self.scale,
                                     config=self.config.init)
         if report["reinitialised"] and optimizer is not None:
             optimizer.state.clear()  # old Adam moments belong to the previous estimate
-        if self.planes.gravity_ok:
-            normals = surfel_normals_world(quats)
-            walls = estimate_wall_directions(normals.cpu(), probs.cpu(), self.planes.gravity.detach().cpu())
-            self.wall_directions = to_tensor(walls, normals)
-            report["wall_directions_deg"] = [round(float(a), 2) for a in walls.angles_deg]
         if self.transform is not None and self.planes.gravity_ok:
             report["planes_original"] = planes_to_original(self.planes.to_estimate(), self.transform, self.scale).as_dict()
         self.last_report = report
@@ -129,13 +116,8 @@ class StructureTerms:
         offsets = planes.valid_offsets()
         if self.config.plane_offsets_from == "render":
             offsets = tuple(None if o is None else o.detach() for o in offsets)
-        total = maybe_compiled(structure_3d_total, compiled, dynamic=True)(
+        return maybe_compiled(structure_3d_total, compiled, dynamic=True)(
             planes.gravity_raw, *offsets, means, quats, probs, self.scale)
-        if self.config.wall_direction_weight > 0 and self.wall_directions is not None:
-            normals = surfel_normals_world(quats)
-            total = total + self.config.wall_direction_weight * wall_direction_loss(
-                normals, probs.detach(), self.wall_directions.to(normals))
-        return total
 
     def loss_offsets(self, depth: Float[Tensor, "H W 1"], world_to_camera: Float[Tensor, "4 4"],
                      K: Float[Tensor, "3 3"], pixel_probs: Float[Tensor, "H W 4"], valid: Tensor) -> Optional[Tensor]:

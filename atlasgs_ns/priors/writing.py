@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from atlasgs_ns.data.contract import MAP_EXTENSIONS, SCENE_JSON, SceneDataError, read_scene_json
+from atlasgs_ns.file_modes import replace_atomically
 
 TMP_PREFIX = ".atlasgs-priors-"
 
@@ -35,12 +36,6 @@ def _encode(path: Path, data: np.ndarray) -> bytes:
             raise SceneDataError(path, "PNG encoding failed")
         return encoded.tobytes()
     raise ValueError(f"{path}: only .npy and .png maps are written")
-
-
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 class MapWriter:
@@ -88,5 +83,5 @@ def update_scene_json(scene: Path, updates: Dict[str, object], provenance: Dict[
     data.update(updates)
     priors = data.get("priors") if isinstance(data.get("priors"), dict) else {}
     data["priors"] = {**priors, **provenance}
-    write_bytes_atomic(path, (json.dumps(data, indent=2) + "\n").encode("utf-8"))
+    replace_atomically(path, (json.dumps(data, indent=2) + "\n").encode("utf-8"))
     return path

@@ -8,7 +8,6 @@ wall seen for a while is not mistaken for blur).
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
@@ -19,6 +18,7 @@ from jaxtyping import UInt8
 
 from atlasgs_ns.data.contract import IMAGE_EXTENSIONS, SceneDataError, read_image
 from atlasgs_ns.data.resize import resize_image
+from atlasgs_ns.file_modes import replace_atomically
 
 VIDEO_EXTENSIONS: Tuple[str, ...] = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm")
 FRAME_PREFIX = "frame_"
@@ -98,12 +98,10 @@ def list_photos(folder: Path) -> List[Path]:
 
 def _write_image(path: Path, rgb: UInt8[np.ndarray, "H W 3"]) -> None:
     params = [cv2.IMWRITE_JPEG_QUALITY, 95] if path.suffix.lower() in (".jpg", ".jpeg") else []
-    tmp = path.with_name(f".tmp-{path.name}")
     ok, data = cv2.imencode(path.suffix, np.ascontiguousarray(rgb[..., ::-1]), params)
     if not ok:
         raise OSError(f"could not encode {path}")
-    tmp.write_bytes(data.tobytes())
-    os.replace(tmp, path)
+    replace_atomically(path, data.tobytes())
 
 
 def copy_photos(folder: Path, out_dir: Path, max_size: int, progress: Callable) -> FrameReport:

@@ -19,8 +19,8 @@ import pycolmap
 
 from atlasgs_ns.data import contract
 from atlasgs_ns.data.contract import SceneDataError
+from atlasgs_ns.file_modes import replace_atomically
 from atlasgs_ns.priors.checkpoints import default_models_dir
-from atlasgs_ns.priors.writing import write_bytes_atomic
 from atlasgs_ns.process import frames, sfm
 from atlasgs_ns.process.gravity import UpEstimate, estimate_up, rotation_to_z
 from atlasgs_ns.process.progress import make_progress
@@ -314,7 +314,7 @@ class Processor:
         path = self.out / contract.SCENE_JSON
         data = json.loads(path.read_text(encoding="utf-8")) if path.exists() else {}
         data.update({"kind": self.options.kind, "units": "meters" if metric else "unknown", "process_data": record})
-        write_bytes_atomic(path, (json.dumps(data, indent=2) + "\n").encode("utf-8"))
+        replace_atomically(path, (json.dumps(data, indent=2) + "\n").encode("utf-8"))
 
     def _priors(self, config, overwrite: bool) -> dict:
         from dataclasses import replace

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Dict, List, Optional
 
 from atlasgs_ns.data.contract import IMAGE_EXTENSIONS, SceneDataError
+from atlasgs_ns.file_modes import replace_atomically
 
 STATE_FILE = "process_state.json"
 VERSION = 1
@@ -92,10 +92,7 @@ class ProcessState:
         self.save()
 
     def save(self) -> None:
-        self.out.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(f".{STATE_FILE}.{os.getpid()}")
-        tmp.write_text(json.dumps(self.data, indent=2, default=str) + "\n", encoding="utf-8")
-        os.replace(tmp, self.path)
+        replace_atomically(self.path, (json.dumps(self.data, indent=2, default=str) + "\n").encode("utf-8"))
 
 
 def check_separate(input_path: Path, out: Path) -> None:

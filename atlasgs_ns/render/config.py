@@ -5,9 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from .torch_composite import DEFAULT_MAX_PAIRS
-
 Backend = Literal["auto", "gsplat", "torch"]
+DEFAULT_MAX_PAIRS = 1 << 21  # (pixel, surfel) pairs per step of the torch rasterizer's dense candidate test
 
 
 @dataclass

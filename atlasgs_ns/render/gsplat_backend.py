@@ -29,7 +29,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-from atlasgs_ns.compiled import maybe_compiled
+from atlasgs_ns.render.compiled import maybe_compiled
 
 from .config import RasterizerConfig
 from .projection import TILE_SIZE, homography_and_inverse_depth, perturb_centre

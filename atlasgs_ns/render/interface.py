@@ -8,7 +8,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-from atlasgs_ns.compiled import maybe_compiled
+from atlasgs_ns.render.compiled import maybe_compiled
 
 from .config import Backend, RasterizerConfig
 from .depth_normals import normals_from_depth

@@ -14,7 +14,7 @@ import torch
 from jaxtyping import Float, Int, Bool
 from torch import Tensor
 
-from atlasgs_ns.device_values import small_constant
+from atlasgs_ns.render.device_values import small_constant
 
 # Constants of gsplat's 2DGS rasterizer, used identically by the torch backend.
 ALPHA_MAX = 0.999

@@ -16,7 +16,6 @@ reference the fused backward is tested against).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Optional
 
 import torch
@@ -31,15 +30,7 @@ from .projection import (
     TRANSMITTANCE_MIN,
 )
 from .config import RasterizerConfig
-from .torch_composite import CompositeResult, composite_tiles_fused
-
-
-@dataclass
-class TileBins:
-    table: Int[Tensor, "n_tiles L"]  # surfel ids front to back per tile; padding = N (a null surfel)
-    counts: Int[Tensor, "n_tiles"]
-    tiles_x: int
-    tiles_y: int
+from .torch_composite import CompositeResult, TileBins, composite_tiles_fused
 
 
 def bin_surfels_to_tiles(

@@ -26,20 +26,28 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Optional
+from typing import Optional
 
 import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from .config import DEFAULT_MAX_PAIRS
 from .projection import ALPHA_MAX, ALPHA_MIN, FILTER_INV_SQUARE, TILE_SIZE, TRANSMITTANCE_MIN
 
-if TYPE_CHECKING:
-    from .torch_backend import TileBins
+
+@dataclass
+class TileBins:
+    """Which surfels each screen tile composites, front to back."""
+
+    table: Int[Tensor, "n_tiles L"]  # surfel ids front to back per tile; padding = N (a null surfel)
+    counts: Int[Tensor, "n_tiles"]
+    tiles_x: int
+    tiles_y: int
+
 
 LOG_T_MIN = math.log(TRANSMITTANCE_MIN)
-DEFAULT_MAX_PAIRS = 1 << 21  # (pixel, surfel) pairs per step of the dense candidate test
 # Relative + absolute slack of the candidate test (it runs on products, the exact test on quotients).
 CANDIDATE_SLACK = 1e-3
 
@@ -374,7 +382,7 @@ def composite_tiles_fused(
     opacities: Float[Tensor, "N"],
     channels: Float[Tensor, "N D"],
     depths: Float[Tensor, "N"],
-    bins: "TileBins",
+    bins: TileBins,
     width: int,
     height: int,
     detached_channels: Optional[Float[Tensor, "N E"]] = None,

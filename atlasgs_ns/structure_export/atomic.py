@@ -10,10 +10,7 @@ from atlasgs_ns.file_modes import replace_atomically
 
 def write_bytes_atomic(path: Path, data: bytes, overwrite: bool = False) -> Path:
     """Writes `data` to `path` through a temporary file; refuses to replace a file unless `overwrite`."""
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path}: exists; pass --overwrite to replace it")
-    return replace_atomically(path, data)
+    return replace_atomically(path, data, overwrite)
 
 
 def write_json(path: Path, data: dict, overwrite: bool = False) -> Path:

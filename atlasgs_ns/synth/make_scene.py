@@ -1,4 +1,4 @@
-"""`atlasgs-make-scene`: write a synthetic Atlanta-world scene in the scene contract (README, "Scene directory contract")
+"""`atlasgs-make-scene`: write a synthetic Atlanta-world scene in the scene contract (docs/data.md)
 plus ground truth (docs/interfaces.md), with real COLMAP triangulation from the known poses."""
 
 from __future__ import annotations

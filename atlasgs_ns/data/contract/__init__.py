@@ -1,4 +1,4 @@
-"""Scene directory contract v1 (the README's "Scene directory contract"): one namespace for its readers.
+"""Scene directory contract v1 (docs/data.md): one namespace for its readers.
 
 Every reader checks what it reads against the contract and raises `SceneDataError` naming the file and
 the problem. The modules, one job each:

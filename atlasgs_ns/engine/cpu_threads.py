@@ -2,11 +2,10 @@
 
 torch's intra-op pool defaults to one thread per core, and every parallel op waits at a barrier for all
 of its threads. As soon as another process takes a core, each op waits for the thread that is not
-running, so a shared machine slows training by an order of magnitude (BENCHMARKS.md, "CPU threads").
-Leaving cores free keeps the slowdown proportional to the load instead.
+running, so a shared machine slows training many times over. Leaving cores free keeps the slowdown proportional to the load instead.
 
 Precedence: `ATLASGS_CPU_THREADS=N` if set; else `OMP_NUM_THREADS` if set (torch already read it, so
-nothing is changed); else half the cores, at least 1. `python -m atlasgs_ns.cpu_threads` prints the
+nothing is changed); else half the cores, at least 1. `python -m atlasgs_ns.engine.cpu_threads` prints the
 count; scripts/demo.sh and scripts/test.sh export it as OMP_NUM_THREADS, so that open3d and the BLAS
 use it too.
 """
@@ -63,5 +62,5 @@ def apply_cpu_threads(environ: Mapping[str, str] = os.environ) -> int:
     return torch.get_num_threads()
 
 
-if __name__ == "__main__":  # `python -m atlasgs_ns.cpu_threads`: the count, for scripts to export as OMP_NUM_THREADS
+if __name__ == "__main__":  # `python -m atlasgs_ns.engine.cpu_threads`: the count, for scripts to export as OMP_NUM_THREADS
     print(effective_cpu_threads())

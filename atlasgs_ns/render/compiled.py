@@ -1,7 +1,7 @@
 """torch.compile for the small-tensor math around the rasterizer, built once per function.
 
-A training step is bound by the host launching ~1,500 small kernels (BENCHMARKS.md, profiles): compiling
-the per-surfel and per-pixel math fuses them, forward and backward. Used for training steps only
+A training step is bound by the host launching many small kernels: compiling the per-surfel and per-pixel
+math fuses them, forward and backward. Used for training steps only
 (`torch.is_grad_enabled()`): the viewer renders at any resolution, and each new size of a statically
 compiled function would compile again.
 """
