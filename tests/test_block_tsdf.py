@@ -105,6 +105,7 @@ def test_band_allocation_covers_the_truncation_band_only():
     assert float(centre_dist.max()) < np.sqrt(3) * (0.05 + 0.5 * volume.block_length) + 1e-9
 
 
+@pytest.mark.slow  # fuses a large plane twice
 def test_plane_across_many_blocks_is_watertight_and_matches_the_dense_grid():
     frame = _plane_frame()
     band = build_block_volume([frame], 0.01, 0.05, 10.0, device="cpu", progress=False)

@@ -86,6 +86,7 @@ NS_TRAIN = Path(sys.executable).parent / "ns-train"
 
 
 @pytest.mark.skipif(not NS_TRAIN.exists(), reason="ns-train is not installed next to this interpreter")
+@pytest.mark.slow  # runs ns-train in a subprocess
 def test_ns_train_on_a_bad_scene_says_one_line_and_writes_nothing(tmp_path, make_tiny_scene):
     no_model = make_tiny_scene()
     import shutil

@@ -3,14 +3,15 @@ forward and backward, compiles once for changing surfel counts, and is bypassed 
 
 from __future__ import annotations
 
+import pytest
 import torch
 import torch.nn.functional as F
 from torch._dynamo.utils import counters
 
-from atlasgs_ns.render.compiled import compiled, maybe_compiled
 from atlasgs_ns.model.anchor_field import decode_surfels, init_anchor_params
 from atlasgs_ns.model.decoders import SurfelDecoders
 from atlasgs_ns.model.structure import structure_2d_total, structure_3d_total
+from atlasgs_ns.render.compiled import compiled, maybe_compiled
 from atlasgs_ns.render.gsplat_backend import main_pass_inputs
 from atlasgs_ns.render.interface import finish_pixels
 
@@ -24,6 +25,7 @@ def _grads(params, loss):
     return [p.grad.clone() for p in params]
 
 
+@pytest.mark.slow  # torch.compile builds kernels
 def test_compiled_decode_matches_eager_and_compiles_once_for_every_anchor_count():
     g = torch.Generator().manual_seed(0)
     decoders = SurfelDecoders(8, 8, 5, 16)
@@ -54,6 +56,7 @@ def test_compiled_decode_matches_eager_and_compiles_once_for_every_anchor_count(
         graphs_before = graphs
 
 
+@pytest.mark.slow  # torch.compile builds kernels
 def test_compiled_per_pixel_finish_matches_eager():
     g = torch.Generator().manual_seed(1)
     H, W = 12, 16
@@ -75,6 +78,7 @@ def test_compiled_per_pixel_finish_matches_eager():
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow  # torch.compile builds kernels
 def test_compiled_main_pass_inputs_match_eager_with_merged_semantics():
     g = torch.Generator().manual_seed(2)
     for n in (50, 64):

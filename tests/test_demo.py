@@ -40,6 +40,7 @@ def _demo(root: Path, env: dict) -> subprocess.CompletedProcess:
     return subprocess.run(["bash", "scripts/demo.sh"], cwd=root, env=env, capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow  # runs scripts/demo.sh twice
 @pytest.mark.parametrize("cut_short", [False, True], ids=["killed", "killed-while-saving"])
 def test_killed_demo_resumes_from_its_checkpoint_and_prints_the_summary(demo_repo, cut_short):
     root, env, calls = demo_repo

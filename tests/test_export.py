@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 import torch
 
+pytestmark = pytest.mark.slow  # trains, exports, runs SfM or generates scenes
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 NS_EXPORT = BIN / "ns-export"

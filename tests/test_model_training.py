@@ -11,6 +11,8 @@ import torch
 
 from atlasgs_ns.configs.method_configs import build_trainer_config
 
+pytestmark = pytest.mark.slow  # trains, exports, runs SfM or generates scenes
+
 STEPS = 240
 
 

@@ -24,6 +24,8 @@ from atlasgs_ns.process.pipeline import ProcessOptions, ScaleWarning, process
 from atlasgs_ns.process.scale import parse_points, scale_from_metric_depth, scale_from_points
 from atlasgs_ns.process.state import STATE_FILE
 
+pytestmark = pytest.mark.slow  # trains, exports, runs SfM or generates scenes
+
 
 def _options(**kwargs) -> ProcessOptions:
     sfm_options = kwargs.pop("sfm", sfm.SfmOptions(num_threads=1))

@@ -18,6 +18,8 @@ import atlasgs_ns.synth.make_scene as make_scene_module
 from atlasgs_ns.synth.make_scene import make_scene
 from atlasgs_ns.synth.presets import PRESETS
 
+pytestmark = pytest.mark.slow  # trains, exports, runs SfM or generates scenes
+
 H, W, N_VIEWS = 240, 320, 32
 
 
