@@ -160,3 +160,39 @@ def test_real_capture_reads():
     assert K.shape == (3, 3) and K[0, 0] > 0 and len(frames) >= 30
     R = np.stack([f.world_from_cam[:3, :3] for f in frames])
     assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-3)
+
+
+def test_trivial_baseline_aligns_the_priors_to_the_sfm_points(box_scene):
+    """benchmarks/prior_tsdf_baseline.py: each prior mapped to metric depth by its SfM points lands near the truth
+    (the simulated priors carry a 4 % smooth warp), and --exact returns gt/depth itself."""
+    from benchmarks.prior_tsdf_baseline import aligned_frames
+
+    scene, _, _ = box_scene
+    frames, views = aligned_frames(scene)
+    exact, _ = aligned_frames(scene, exact=True)
+    assert views == 24 and len(exact) == 24 and len(frames) >= 12
+    by_pose = {tuple(np.round(f.viewmat.ravel(), 6)): f.depth for f in exact}
+    errors = []
+    for frame in frames:
+        truth = by_pose[tuple(np.round(frame.viewmat.ravel(), 6))]
+        both = (frame.depth > 0) & (truth > 0)
+        errors.append(np.median(np.abs(frame.depth[both] - truth[both]) / truth[both]))
+    assert np.median(errors) < 0.05
+
+
+def test_sensor_depth_and_intrinsics_conventions(tmp_path):
+    """Millimetre PNG depth -> metres with 0, 65535 and beyond max_depth invalid; intrinsics of a resized image
+    scale continuous image coordinates (pixel centres at +0.5): u' = s u."""
+    from benchmarks.real_capture import read_depth, scaled_intrinsics
+
+    raw = np.array([[0, 1000, 65535], [2500, 4500, 1234]], dtype=np.uint16)
+    cv2.imwrite(str(tmp_path / "d.png"), raw)
+    depth = read_depth(tmp_path / "d.png", 1000.0, 4.0)
+    assert np.allclose(depth, [[0, 1.0, 0], [2.5, 0, 1.234]], atol=1e-6)
+    K = np.array([[585.0, 0, 320], [0, 585.0, 240], [0, 0, 1]])
+    half = scaled_intrinsics(K, 0.5, 0.5)
+    point = np.array([0.3, -0.2, 2.0])
+    u = K @ point / point[2]
+    u_half = half @ point / point[2]
+    assert np.allclose(u_half[:2], u[:2] * 0.5)
+    assert np.allclose(np.diag(half)[:2], [292.5, 292.5]) and np.allclose(half[:2, 2], [160, 120])
