@@ -58,10 +58,11 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from atlasgs_ns.fusion import DepthFrame, TriangleMesh, fuse_tsdf, write_mesh  # noqa: E402
-from atlasgs_ns.synth.priors import IGNORE_LABEL, PriorErrorModel, depth_prior, normal_prior, pseudo_labels  # noqa: E402
+from atlasgs_ns.synth.priors import (  # noqa: E402
+    IGNORE_LABEL, PriorErrorModel, depth_prior, normal_prior, pseudo_labels)
 from atlasgs_ns.synth.sfm import covisible_pairs, triangulate_known_poses  # noqa: E402
 from atlasgs_ns.synth.writer import write_json, write_png_gray, write_png_rgb  # noqa: E402
-from benchmarks.real_labels import METHOD, StructureSettings, label_structure  # noqa: E402
+from benchmarks.real_labels import METHOD, StructureSettings, face_geometry, label_structure  # noqa: E402
 
 CLASS_NAMES = ("other", "wall", "floor", "ceiling")
 INVALID_DEPTH = (0, 65535)
@@ -109,7 +110,8 @@ def read_source(src: Path) -> tuple[np.ndarray, List[SourceFrame]]:
         if match is None:
             continue
         stem = pose.name[: -len(".pose.txt")]
-        color = next((src / f"{stem}.color.{ext}" for ext in ("jpg", "png") if (src / f"{stem}.color.{ext}").is_file()), None)
+        colors = [src / f"{stem}.color.{ext}" for ext in ("jpg", "png")]
+        color = next((path for path in colors if path.is_file()), None)
         depth = src / f"{stem}.depth.png"
         if color is None or not depth.is_file():
             raise FileNotFoundError(f"{src}: {stem} has a pose but no colour image or no depth.png")
@@ -230,11 +232,6 @@ def select_views(frames: List[SourceFrame], s: ConvertSettings) -> List[SourceFr
     return chosen if s.max_views is None else chosen[: s.max_views]
 
 
-def _resize_depth(depth: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Nearest-neighbour resize that keeps invalid pixels invalid (no blending across holes or edges)."""
-    return cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
-
-
 def convert(src: Path, out_dir: Path, settings: ConvertSettings = ConvertSettings(),
             structure: StructureSettings = StructureSettings(), error_model: PriorErrorModel = PriorErrorModel(),
             overwrite: bool = False, source_record: Optional[dict] = None) -> dict:
@@ -248,8 +245,11 @@ def convert(src: Path, out_dir: Path, settings: ConvertSettings = ConvertSetting
     if len(views) < 3:
         raise ValueError(f"{src}: {len(views)} views after --first {s.first} --stride {s.stride}; need at least 3")
     w_src, h_src = cv2.imread(str(views[0].color)).shape[1::-1]
-    K_color = K_src if s.color_intrinsics is None else np.array(
-        [[s.color_intrinsics[0], 0, s.color_intrinsics[2]], [0, s.color_intrinsics[1], s.color_intrinsics[3]], [0, 0, 1]])
+    if s.color_intrinsics is None:
+        K_color = K_src
+    else:
+        fx, fy, cx, cy = s.color_intrinsics
+        K_color = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
     K = scaled_intrinsics(K_color, s.width / w_src, s.height / h_src)
 
     t0 = time.perf_counter()
@@ -305,7 +305,7 @@ def convert(src: Path, out_dir: Path, settings: ConvertSettings = ConvertSetting
         ids, dist = renderer.closest_faces(points)
         point_labels = labels.face_labels[ids] if len(ids) else np.zeros(0, np.uint8)
         per_class = {name: int((point_labels == c).sum()) for c, name in enumerate(CLASS_NAMES)}
-        face_area = _face_areas(mesh)
+        face_area = face_geometry(mesh)[2]
         area = {name: round(float(face_area[labels.face_labels == c].sum()), 3) for c, name in enumerate(CLASS_NAMES)}
         points_per_view = _points_per_view(sfm.reconstruction, names)
         write_mesh(tmp / "gt" / "mesh.ply", mesh)
@@ -341,11 +341,6 @@ def convert(src: Path, out_dir: Path, settings: ConvertSettings = ConvertSetting
         raise
     summary["seconds"] = round(time.perf_counter() - t_start, 1)
     return summary
-
-
-def _face_areas(mesh: TriangleMesh) -> np.ndarray:
-    v = mesh.vertices[mesh.faces]
-    return 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
 
 
 def _percentiles_cm(dist: np.ndarray) -> dict:
@@ -409,7 +404,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--max-depth", type=float, default=d.max_depth)
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--color-intrinsics", type=float, nargs=4, default=None, metavar=("FX", "FY", "CX", "CY"),
-                        help="the colour camera's intrinsics at source size, where they differ from camera-intrinsics.txt")
+                        help="the colour camera's intrinsics at source size where camera-intrinsics.txt is not it")
     parser.add_argument("--source-json", type=Path, default=None,
                         help="JSON recorded as scene.json real_capture.source (repository, commit, licence)")
     parser.add_argument("--overwrite", action="store_true")

@@ -5,8 +5,8 @@ faces whose normals lie near the cameras' mean up vector (`atlasgs_ns.process.gr
 refit by total least squares to its faces. Each face is then labelled from its normal against gravity and its
 height: floor (up-facing, on the floor plane), ceiling (down-facing, on one plane above every camera), wall
 (vertical, on a vertical plane at least `min_wall_height` tall and `min_wall_width` wide, peeled off the vertical
-faces by RANSAC) and other (everything else: furniture, cabinet fronts, clutter). Why: a real capture comes
-without labels, and the geometry is the only truth it has.
+faces by RANSAC and refit to contain gravity) and other (everything else: furniture, cabinet fronts, clutter).
+Why: a real capture comes without labels, and the geometry is the only truth it has.
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ OTHER, WALL, FLOOR, CEILING = 0, 1, 2, 3
 
 METHOD = ("pseudo-labels from the fused sensor mesh: gravity = normal of the lowest large horizontal plane with "
           "the cameras above it; floor = up-facing faces on that plane; ceiling = down-facing faces on one plane "
-          "above every camera; wall = vertical faces on vertical planes (RANSAC) at least min_wall_height tall and "
-          "min_wall_width wide; other = the rest")
+          "above every camera; wall = vertical faces on vertical planes (RANSAC, refit to contain gravity) at least "
+          "min_wall_height tall and min_wall_width wide; other = the rest")
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,7 @@ class StructureSettings:
     min_wall_height: float = 1.2  # metres of vertical extent (2nd to 98th percentile) of a wall's faces
     min_wall_width: float = 0.8  # metres of horizontal extent of a wall's faces
     max_plane_tries: int = 24  # vertical planes peeled off before giving up
+    max_wall_tilt_deg: float = 5.0  # a RANSAC plane whose normal leaves the horizontal by more is no wall
     ransac_points: int = 50_000  # face centroids each RANSAC fit samples
     seed: int = 0
 
@@ -96,7 +97,8 @@ def _floor(centroids, normals, areas, centres, guess, s: StructureSettings) -> t
         idx = rng.choice(idx, 100_000, replace=False)
     floors = [p for p in horizontal_planes(centroids[idx], centres, guess, seed=s.seed) if p.is_floor]
     for plane in sorted(floors, key=lambda p: p.height):  # the lowest plane with enough area
-        on = (np.abs(centroids @ plane.normal - plane.height) < s.plane_distance) & (normals @ plane.normal > np.cos(np.radians(s.horizontal_deg)))
+        on = ((np.abs(centroids @ plane.normal - plane.height) < s.plane_distance)
+              & (normals @ plane.normal > np.cos(np.radians(s.horizontal_deg))))
         if areas[on].sum() >= s.min_plane_area:
             normal, offset = refine_plane_lstsq(centroids[on])
             if normal @ guess < 0:
@@ -133,17 +135,25 @@ def _walls(centroids, normals, areas, heights, up, floor_height, ceiling_height,
     for _ in range(s.max_plane_tries):
         if areas[remaining].sum() < s.min_plane_area or len(remaining) < 3:
             break
-        sample = remaining if len(remaining) <= s.ransac_points else rng.choice(remaining, s.ransac_points, replace=False)
+        sample = (remaining if len(remaining) <= s.ransac_points
+                  else rng.choice(remaining, s.ransac_points, replace=False))
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centroids[sample]))
-        plane, _ = cloud.segment_plane(s.plane_distance, 3, 1000)
-        normal = np.asarray(plane[:3], dtype=np.float64)
-        offset = float(plane[3]) / np.linalg.norm(normal)
-        normal /= np.linalg.norm(normal)
-        on_plane = np.abs(centroids[remaining] @ normal + offset) < s.plane_distance
+        plane, inliers = cloud.segment_plane(s.plane_distance, 3, 1000)
+        fitted = np.asarray(plane[:3], dtype=np.float64)
+        fitted_offset = float(plane[3]) / np.linalg.norm(fitted)
+        fitted /= np.linalg.norm(fitted)
+        # an Atlanta wall contains gravity: keep the fit's horizontal direction, its offset from its inliers
+        normal = fitted - (fitted @ up) * up
+        normal /= max(np.linalg.norm(normal), 1e-12)
+        offset = -float(np.median(centroids[sample[np.asarray(inliers, dtype=np.int64)]] @ normal))
+        on_plane = ((np.abs(centroids[remaining] @ normal + offset) < s.plane_distance)
+                    | (np.abs(centroids[remaining] @ fitted + fitted_offset) < s.plane_distance))
         remaining = remaining[~on_plane]
+        if abs(fitted @ up) > np.sin(np.radians(s.max_wall_tilt_deg)):
+            continue
         aligned = np.flatnonzero((np.abs(centroids @ normal + offset) < s.plane_distance)
                                  & (np.abs(normals @ normal) > np.cos(np.radians(s.member_deg))) & free)
-        if abs(normal @ up) > np.sin(np.radians(10.0)) or areas[aligned].sum() < s.min_plane_area:
+        if areas[aligned].sum() < s.min_plane_area:
             continue
         along = np.cross(up, normal)
         along /= np.linalg.norm(along)
@@ -162,7 +172,7 @@ def _walls(centroids, normals, areas, heights, up, floor_height, ceiling_height,
         base = base - (base @ along) * along
         walls.append({"normal": normal.tolist(), "offset": offset,
                       "endpoints": [(base + t_lo * along).tolist(), (base + t_hi * along).tolist()],
-                      "height": float(ceiling_height - floor_height) if ceiling_height is not None else float(h_hi)})
+                      "height": float((ceiling_height if ceiling_height is not None else h_hi) - floor_height)})
     return is_wall, walls
 
 

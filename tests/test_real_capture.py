@@ -53,7 +53,8 @@ def _write_capture(src: Path, world_from_room: np.ndarray, n: int = 24, width: i
     for i in range(n):
         yaw = 2 * np.pi * i / n
         centre = np.array([1.5 + 0.4 * np.cos(yaw), 1.3 + 0.3 * np.sin(yaw), 1.4])
-        forward = np.array([np.cos(yaw + 0.6), np.sin(yaw + 0.6), 0.8 * np.sin(2 * np.pi * i / 12)])  # up to the ceiling, down to the floor
+        pitch = 0.8 * np.sin(2 * np.pi * i / 12)  # up to the ceiling, down to the floor
+        forward = np.array([np.cos(yaw + 0.6), np.sin(yaw + 0.6), pitch])
         forward /= np.linalg.norm(forward)
         right = np.cross(forward, [0.0, 0.0, 1.0])
         right /= np.linalg.norm(right)
@@ -79,7 +80,8 @@ def box_scene(tmp_path_factory):
     world_from_room[:3, :3] = _rotation(np.array([0.3, -1.0, 0.2]), 35.0)
     world_from_room[:3, 3] = [0.4, -1.1, 2.0]
     _write_capture(root / "src", world_from_room)
-    settings = ConvertSettings(stride=1, width=160, height=120, voxel_size=0.02, max_depth=6.0, min_cluster_triangles=50)
+    settings = ConvertSettings(stride=1, width=160, height=120, voxel_size=0.02, max_depth=6.0,
+                               min_cluster_triangles=50)
     summary = convert(root / "src", root / "scene", settings, StructureSettings(min_wall_height=1.0))
     return root / "scene", world_from_room, summary
 
@@ -112,6 +114,11 @@ def test_gravity_and_labels_follow_the_box(box_scene):
     assert abs(planes["floor_offset"] - floor_true) < 0.01
     assert abs(planes["ceiling_offset"] - (ROOM[2] - floor_true)) < 0.01
     assert len(planes["wall_normals"]) == 2 and len(planes["wall_segments"]) >= 3
+    a, b = np.array(planes["wall_normals"])
+    assert abs(a @ b) < np.sin(np.radians(1.0))  # the box's two wall directions, perpendicular
+    for wall in planes["wall_segments"]:
+        assert abs(np.dot(wall["normal"], up_true)) < np.sin(np.radians(1.0))
+        assert abs(wall["height"] - ROOM[2]) < 0.02
 
     mesh = read_mesh(scene / "gt" / "mesh.ply")
     labels = np.load(scene / "gt" / "face_labels.npy")
