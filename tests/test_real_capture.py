@@ -86,6 +86,7 @@ def box_scene(tmp_path_factory):
     return root / "scene", world_from_room, summary
 
 
+@pytest.mark.slow  # converts a capture: TSDF fusion and COLMAP triangulation
 def test_converted_box_room_follows_the_contract(box_scene):
     scene, _, summary = box_scene
     assert run_check(scene) == 0
@@ -96,6 +97,7 @@ def test_converted_box_room_follows_the_contract(box_scene):
     assert summary["sfm_distance_to_reference_cm"]["median"] < 2.0  # the given poses triangulate onto the surface
 
 
+@pytest.mark.slow  # converts a capture: TSDF fusion and COLMAP triangulation
 def test_fused_reference_mesh_lies_on_the_box(box_scene):
     scene, world_from_room, _ = box_scene
     mesh = read_mesh(scene / "gt" / "mesh.ply")
@@ -105,6 +107,7 @@ def test_fused_reference_mesh_lies_on_the_box(box_scene):
     assert np.percentile(to_plane, 99) < 0.01
 
 
+@pytest.mark.slow  # converts a capture: TSDF fusion and COLMAP triangulation
 def test_gravity_and_labels_follow_the_box(box_scene):
     scene, world_from_room, summary = box_scene
     up_true = world_from_room[:3, 2]
@@ -139,6 +142,7 @@ def test_gravity_and_labels_follow_the_box(box_scene):
     assert summary["sfm_points_per_class"]["wall"] > 0
 
 
+@pytest.mark.slow  # converts a capture: TSDF fusion and COLMAP triangulation
 def test_rendered_depth_is_z_depth(box_scene):
     """gt/depth is the z-depth of the reference mesh: back-projected, it lands on the box."""
     scene, world_from_room, _ = box_scene
@@ -169,6 +173,7 @@ def test_real_capture_reads():
     assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-3)
 
 
+@pytest.mark.slow  # converts a capture: TSDF fusion and COLMAP triangulation
 def test_trivial_baseline_aligns_the_priors_to_the_sfm_points(box_scene):
     """benchmarks/prior_tsdf_baseline.py: each prior mapped to metric depth by its SfM points lands near the truth
     (the simulated priors carry a 4 % smooth warp), and --exact returns gt/depth itself."""
