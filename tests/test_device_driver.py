@@ -13,7 +13,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 DRIVER = REPO / "benchmarks" / "device" / "gpu.sh"
-SUBCOMMANDS = ("setup", "smoke", "quick", "compare", "quality", "pair", "long", "speed", "ab", "one-call", "urban")
+SUBCOMMANDS = ("setup", "smoke", "quick", "compare", "quality", "pair", "seeds", "long", "speed", "ab", "one-call", "urban")
 
 
 def _run(*args: str, env: dict | None = None, dry: bool = True) -> subprocess.CompletedProcess:
@@ -145,3 +145,36 @@ def test_urban_merge_joins_the_runs_and_names_a_missing_one(tmp_path, capsys):
     rows = (out / "table.md").read_text().splitlines()
     assert len(rows) == 4 and rows[2].startswith("| atlasgs-urban | atlasgs-urban failed")
     assert "gone/results.json: no results" in capsys.readouterr().out
+
+
+def test_pair_exports_the_named_methods_with_the_defaults():
+    result = _run("pair", "3000", "560", env={"METHODS": "splatfacto atlasgs", "EXPORT": "atlasgs"})
+    assert result.returncode == 0, result.stderr
+    commands = _dry_commands(result.stdout + result.stderr)
+    exports = [c for c in commands if "-m atlasgs_ns.export" in c]
+    assert len(exports) == 1 and "--voxel-size" not in exports[0] and "--semantic-mesh" not in exports[0]
+    assert any("atlasgs_ns.eval.eval_mesh" in c for c in commands)
+
+
+def test_seeds_trains_every_seed_and_exports_without_the_structure_step():
+    result = _run("seeds", "3000", "42 7")
+    assert result.returncode == 0, result.stderr
+    commands = _dry_commands(result.stdout + result.stderr)
+    trainings = [c for c in commands if "train_and_measure" in c]
+    assert sorted(re.search(r"--machine.seed (\d+)", c).group(1) for c in trainings) == ["42", "7"]
+    exports = [c for c in commands if "-m atlasgs_ns.export" in c]
+    assert len(exports) == 2 and all("--semantic-mesh False" in c and "--voxel-size 0.02" in c for c in exports)
+
+
+def test_seeds_table_gives_median_worst_and_rejected_ceilings(tmp_path):
+    import json
+
+    for seed, f1, rejected in (("1", 98.0, 0), ("2", 90.0, 3), ("3", 96.0, 0)):
+        (tmp_path / f"seed_{seed}.json").write_text(json.dumps({"seconds_per_1k_steps": 50.0, "test_psnr": 33.0, "anchors": 10}))
+        (tmp_path / f"seed_{seed}.export.metrics.json").write_text(json.dumps({"F1": f1, "CD": 2.0}))
+        (tmp_path / f"seed_{seed}.log").write_text("x; ceiling rejected\n" * rejected)
+    table = subprocess.run([sys.executable, str(REPO / "benchmarks" / "device" / "seeds_table.py"), str(tmp_path),
+                            str(tmp_path), "1", "2", "3"], capture_output=True, text=True, check=True).stdout
+    rows = [line for line in table.splitlines() if line.startswith("| 2 ")]
+    assert rows and rows[0].rstrip().endswith("| 3 |")
+    assert "median F1 96.0, worst 90.0 (6.0 below the median)" in table

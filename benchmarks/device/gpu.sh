@@ -21,7 +21,11 @@ usage: bash benchmarks/device/gpu.sh [--dry-run] SUBCOMMAND ARGS...
                                              Env: ALONE="...", CONCURRENT=1 (ALONE together with the variants),
                                              KEEP="METHOD..." (their checkpoints, no optimiser state: checkpoints.tgz)
   pair STEPS [TIMEOUT_S=580]                 METHODS (default "splatfacto atlasgs") one after the other, each alone,
-                                             same steps, no export; one JSON and log per method
+                                             same steps; one JSON and log per method. Env: EXPORT="METHOD..." (those
+                                             runs then exported with the defaults, timed, and scored: METHOD.export.*)
+  seeds STEPS ["SEEDS"=42 1 2 3 4] [VOXEL=0.02]
+                                             the atlasgs preset at every seed at once on $SCENE, each exported
+                                             (VOXEL, no structure step) and scored; seeds_table.md, seeds.tgz
   long METHOD STEPS [TIMEOUT_S=560]          one method alone for the longest schedule a call allows, no export
   speed SCENE [PROFILE_STEPS=600] [SPLATFACTO_STEPS=3000]
                                              profile of the preset (PROFILE_ARGS), of an older package (BEFORE=TGZ),
@@ -217,9 +221,47 @@ cmd_pair() {
   for method in ${METHODS:-splatfacto atlasgs}; do  # each gets the time left: a slow call cuts off the last one
     stamp "$method"; train_alone "$method" "$method" "$steps" $(( $(left "$limit") - 5 )) 8 || stamp "$method: exit status $?"
   done
+  for method in $EXPORT; do  # the export with its defaults (structure included), timed, then scored
+    export_and_score "$method" "$(run_dir_of "$OUT/$method.json")/config.yml" "$OUT/$method.export" "$(left "$limit")"
+  done
   for log in "$OUT"/*.log; do  # the trainer's last step-rate line of each run (a cut-off run has no JSON)
     [ -f "$log" ] && echo "$(basename "$log"): $(grep -aE "^ *[0-9]+ +\(.*ms" "$log" | tail -1 | tr -s ' ')"
   done
+}
+
+run_dir_of() {  # train_and_measure JSON -> the run's output folder
+  command python3 -c "import json, sys; print(json.load(open(sys.argv[1]))['output_dir'])" "$1" 2>/dev/null
+}
+
+export_and_score() {  # METHOD CONFIG PREFIX TIMEOUT_S [export args]: PREFIX.log (export), PREFIX.metrics.json, timed
+  local method=$1 config=$2 prefix=$3 limit=$4; shift 4
+  local started=$(date +%s)
+  timeout "$limit" python3 -m atlasgs_ns.export --load-config "$config" --output-dir "/tmp/mesh_$(basename "$prefix")" \
+    --backend torch --overwrite True "$@" > "$prefix.log" 2>&1
+  local rc=$?
+  stamp "$method export: exit status $rc, $(( $(date +%s) - started )) s"
+  grep -aE "Fused mesh|Structure step|Wrote|seconds|Traceback|Error" "$prefix.log" | tail -8
+  [ $rc -eq 0 ] || return $rc
+  timeout 120 python3 -m atlasgs_ns.eval.eval_mesh --pred "/tmp/mesh_$(basename "$prefix")/mesh.ply" \
+    --scene "${SCENE:-.device/scenes/full}" --output "$prefix.metrics.json" --overwrite --backend torch > "$prefix.eval.log" 2>&1
+  grep -oE '"(F1|CD|Acc|Comp)": [0-9.]+' "$prefix.metrics.json" 2>/dev/null | tr '\n' ' '; echo
+}
+
+cmd_seeds() {  # the preset at several seeds at once (concurrent: valid scores, contended times)
+  local steps=${1:?steps} seeds=${2:-42 1 2 3 4} voxel=${3:-0.02} s pids=""
+  local scene=${SCENE:-.device/scenes/full}
+  gpu_info
+  for s in $seeds; do
+    ( train_alone atlasgs "seed_$s" "$steps" "$(left 420)" 8 --machine.seed "$s" > /dev/null
+      export_and_score atlasgs "$(run_dir_of "$OUT/seed_$s.json")/config.yml" "/tmp/seed_$s.export" 150 \
+        --voxel-size "$voxel" --semantic-mesh False ) & pids="$pids $!"
+    sleep 2
+  done
+  # shellcheck disable=SC2086
+  wait $pids
+  command python3 benchmarks/device/seeds_table.py "$OUT" /tmp $seeds | tee "$OUT/seeds_table.md"
+  mv /tmp/seed_*.export.* "$OUT/" 2>/dev/null
+  tar czf /tmp/seeds.tgz -C "$OUT" $(cd "$OUT" && ls seed_* 2>/dev/null) && rm -f "$OUT"/seed_* && mv /tmp/seeds.tgz "$OUT/"
 }
 
 cmd_long() {
@@ -319,7 +361,7 @@ cmd_urban() {
 command=${1:-help}; shift 2>/dev/null
 case "$command" in
   help|-h|--help) usage; exit 0 ;;
-  setup|smoke|quick|compare|quality|pair|long|speed|ab|urban) handler=cmd_$command ;;
+  setup|smoke|quick|compare|quality|pair|seeds|long|speed|ab|urban) handler=cmd_$command ;;
   one-call) handler=cmd_one_call ;;
   *) echo "gpu.sh: unknown subcommand '$command'" >&2; usage >&2; exit 2 ;;
 esac
