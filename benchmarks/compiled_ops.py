@@ -1,12 +1,12 @@
-"""Operators dispatched by the training-step math with and without `rasterizer.compile` (CPU or GPU).
+"""Kernel launches of the training-step math with and without `rasterizer.compile` (CPU or GPU).
 
     python benchmarks/compiled_ops.py [--anchors 3000] [--height 480 --width 640] [--device cpu]
 
 For each compiled function (frustum selection, decoding, main-pass preparation, per-pixel finish, the two
 structure terms) one forward + backward runs eagerly and compiled (after a warm-up call that compiles), under
-torch.profiler; the table counts the `aten::` operator events of each (on a GPU each leaf operator is about one
-kernel launch, and the host launching them bounds a training step: BENCHMARKS.md). Counts include nested
-operators (aten::linear and the aten::addmm inside it), the same way in both columns.
+torch.profiler; the table counts the launches of each as atlasgs_ns.bench.step_counts does (generated kernels and
+leaf computing aten operators on the CPU, the CUDA runtime's launches on a GPU; the host launching them bounds a
+training step: BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from typing import Callable, Dict, Tuple
 
 import torch
 import torch.nn.functional as F
-from torch.profiler import ProfilerActivity, profile
 
+from atlasgs_ns.bench.step_counts import count_step, enable_compiled_kernel_events
 from atlasgs_ns.render.compiled import compiled
 from atlasgs_ns.model.anchor_field import _in_frustum, decode_packed, init_anchor_params
 from atlasgs_ns.model.decoders import SurfelDecoders
@@ -26,10 +26,8 @@ from atlasgs_ns.render.gsplat_backend import main_pass_inputs
 from atlasgs_ns.render.interface import finish_pixels
 
 
-def count_aten(run: Callable[[], None]) -> int:
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
-        run()
-    return sum(e.count for e in prof.key_averages() if e.key.startswith("aten::"))
+def count_launches(run: Callable[[], None]) -> int:
+    return int(count_step(run, cuda=torch.cuda.is_available()).launches_per_step())
 
 
 def cases(anchors: int, height: int, width: int, device: str) -> Dict[str, Tuple[Callable, bool, Callable]]:
@@ -80,7 +78,8 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = ap.parse_args()
-    print(f"aten operator events per forward + backward, {args.anchors} anchors (K=10), {args.width}x{args.height}, "
+    enable_compiled_kernel_events()
+    print(f"kernel launches per forward + backward, {args.anchors} anchors (K=10), {args.width}x{args.height}, "
           f"{args.device}")
     print("| function | eager | compiled |")
     print("|---|---|---|")
@@ -88,7 +87,7 @@ def main() -> None:
     for name, (fn, dynamic, run) in cases(args.anchors, args.height, args.width, args.device).items():
         fused = compiled(fn, dynamic)
         run(fused)  # compiles
-        counts = [count_aten(lambda: run(fn)), count_aten(lambda: run(fused))]
+        counts = [count_launches(lambda: run(fn)), count_launches(lambda: run(fused))]
         totals = [t + c for t, c in zip(totals, counts)]
         print(f"| {name} | {counts[0]} | {counts[1]} |")
     print(f"| total | {totals[0]} | {totals[1]} |")

@@ -5,6 +5,8 @@
 Trains with nerfstudio's own Trainer for `--steps` steps (the schedule of the ns-train arguments), then:
 - phase split: `--phase-steps` further steps where each phase is bracketed by CUDA events (GPU
   timeline ms) and host timers (CPU ms), synchronising once per step;
+- kernel launches and host syncs per phase over `--count-steps` steps (atlasgs_ns.bench.step_counts; the
+  phase clock's own synchronisation once per step included);
 - the torch profiler over `--profiler-steps` steps: the top kernels/ops by CUDA time;
 - rendering FPS over `--fps-frames` training views (cycled) at full resolution (decode + rasterize in eval
   mode, as a viewer would), synchronised per frame (atlasgs_ns.bench.render_speed);
@@ -22,8 +24,8 @@ from pathlib import Path
 from typing import Callable, Dict, List
 
 import torch
-from torch.utils._python_dispatch import TorchDispatchMode
 
+from atlasgs_ns.bench.step_counts import count_step, enable_compiled_kernel_events, phase
 
 
 class PhaseClock:
@@ -35,28 +37,24 @@ class PhaseClock:
         self.gpu_ms: Dict[str, float] = defaultdict(float)
         self.cpu_ms: Dict[str, float] = defaultdict(float)
         self.active = False
-        self.stack: List[str] = []
-        self.ops: Dict[str, int] = defaultdict(int)
-        """aten operators dispatched per innermost phase (each roughly one kernel launch on the GPU)."""
 
     @contextlib.contextmanager
     def phase(self, name: str):
         if not self.active:
             yield
             return
-        self.stack.append(name)
         start_cpu = time.perf_counter()
         if self.cuda:
             start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
             start.record()
         try:
-            yield
+            with phase(name):  # step_counts' phase range: the launch counts use the same phases
+                yield
         finally:
             if self.cuda:
                 end.record()
                 self.pending.append((name, start, end))
             self.cpu_ms[name] += (time.perf_counter() - start_cpu) * 1e3
-            self.stack.pop()
 
     def flush(self) -> None:
         if self.cuda:
@@ -65,21 +63,6 @@ class PhaseClock:
                 self.gpu_ms[name] += start.elapsed_time(end)
         self.pending.clear()
 
-    def count_op(self) -> None:
-        self.ops[self.stack[-1] if self.stack else "outside phases"] += 1
-
-
-class OpCounter(TorchDispatchMode):
-    """Counts every aten operator dispatched while active (forward, backward and optimizer alike). torch.compile'd
-    functions run eagerly under a dispatch mode, so the counts are those of the eager step."""
-
-    def __init__(self, clock: PhaseClock):
-        super().__init__()
-        self.clock = clock
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        self.clock.count_op()
-        return func(*args, **(kwargs or {}))
 
 
 def wrap(owner, attr: str, clock: PhaseClock, name: Callable[..., str] | str) -> None:
@@ -199,10 +182,13 @@ def main(argv: List[str] | None = None) -> None:
     ap.add_argument("--profiler-rows", type=int, default=25)
     ap.add_argument("--fps-frames", type=int, default=60)
     ap.add_argument("--dump-surfels", type=Path, default=None)
-    ap.add_argument("--count-steps", type=int, default=5, help="steps over which aten operators are counted per phase")
+    ap.add_argument("--count-steps", type=int, default=5,
+                    help="steps over which kernel launches and host syncs are counted per phase (step_counts)")
     args = ap.parse_args(own)
 
     from atlasgs_ns.bench.render_speed import measure_fps
+
+    enable_compiled_kernel_events()
     config, trainer = setup_trainer(ns_train, save_config=False)
     cuda = torch.cuda.is_available()
 
@@ -212,14 +198,13 @@ def main(argv: List[str] | None = None) -> None:
     instrument(trainer, clock)
     timed_seconds = run_steps(trainer, step, args.phase_steps, clock)
     step += args.phase_steps
-    ops_per_step: Dict[str, float] = {}
+    counted: Dict = {}
     if args.count_steps:  # same phases, timings of these (slowed) steps discarded
         timings = dict(clock.gpu_ms), dict(clock.cpu_ms)
-        with OpCounter(clock):
-            run_steps(trainer, step, args.count_steps, clock)
+        counted = count_step(lambda: run_steps(trainer, step, args.count_steps, clock), steps=args.count_steps,
+                             cuda=cuda).as_dict()
         step += args.count_steps
         clock.gpu_ms, clock.cpu_ms = (defaultdict(float, t) for t in timings)
-        ops_per_step = {k: round(v / args.count_steps, 1) for k, v in sorted(clock.ops.items(), key=lambda kv: -kv[1])}
     clock.active = False
     if cuda:
         torch.cuda.reset_peak_memory_stats()
@@ -245,8 +230,9 @@ def main(argv: List[str] | None = None) -> None:
         "peak_gpu_memory_gib_steady": round(peak, 3) if peak is not None else None,
         "anchors": int(getattr(model, "num_anchors", 0)),
         "phases": phases,
-        "aten_ops_per_step": ops_per_step,
-        "aten_ops_per_step_total": round(sum(ops_per_step.values()), 1),
+        "launches_per_step": counted.get("launches_per_step"),
+        "syncs_per_step": counted.get("syncs_per_step"),
+        "counts": counted,
         **{f"render_{k}": v for k, v in fps.items()},
         "dumped_surfels": dumped,
     }
@@ -260,12 +246,12 @@ def main(argv: List[str] | None = None) -> None:
     print("|---|---|---|")
     for name, v in phases.items():
         print(f"| {name} | {v['gpu_ms_per_step']} | {v['cpu_ms_per_step']} |")
-    if ops_per_step:
-        print(f"aten operators per step (innermost phase; ~ kernel launches): {result['aten_ops_per_step_total']}")
-        print("| phase | aten ops/step |")
-        print("|---|---|")
-        for name, count in ops_per_step.items():
-            print(f"| {name} | {count} |")
+    if counted:
+        print(f"kernel launches per step: {counted['launches_per_step']:g}, host syncs: {counted['syncs_per_step']:g}")
+        print("| phase (innermost) | launches/step | syncs/step |")
+        print("|---|---|---|")
+        for name, v in counted["phases"].items():
+            print(f"| {name} | {v['launches']:g} | {v['syncs']:g} |")
     if table:
         print(table)
 
