@@ -9,7 +9,8 @@ backward, optimizer step, after-step callbacks: nerfstudio's order, without the 
 numbers of two phases of the schedule, without training up to them (the counts do not depend on the weights):
 - "late": past growth.stop_step and structure.start_2d: every term is on, no growth statistics;
 - "growth": every start step but the 2D structure term's passed, growth statistics accumulate.
-Steps that refine anchors or re-check the plane indicators are skipped. `--warmup` unprofiled steps of each
+Steps that refine anchors or re-check the plane indicators are skipped. Adam runs fused, as on CUDA
+(`fuse_adam_as_on_cuda`). `--warmup` unprofiled steps of each
 phase run first (compilation, Adam's state), then `--steps` steps are counted by atlasgs_ns.bench.step_counts
 (launches: generated C++ kernels and leaf aten operators; syncs: read-backs). "raster core: *" phases are the
 torch rasterizer's projection, tile binning and compositing, which gsplat's CUDA kernels do on the GPU presets
@@ -118,6 +119,16 @@ def instrument(trainer) -> None:
     torch.Tensor.backward = bracketed_backward
 
 
+def fuse_adam_as_on_cuda(trainer) -> None:
+    """Switches every Adam to the fused implementation, which engine/optimizers.py picks on CUDA (the CPU
+    keeps torch's per-parameter loop, whose rounding the CPU results were made with): the proxy counts the
+    optimizer's launches of a GPU step. Done before the first step, so that the state is made for it."""
+    for optimizer in trainer.optimizers.optimizers.values():
+        if isinstance(optimizer, torch.optim.Adam):
+            for group in optimizer.param_groups:
+                group["fused"], group["foreach"] = True, False
+
+
 def outside_core(counts: Dict) -> Dict[str, float]:
     """Launches and syncs per step of the phases outside the rasterizer core (forward and backward)."""
     rows = {name: v for name, v in counts["phases"].items() if CORE_PREFIX not in name}
@@ -132,6 +143,7 @@ def measure_one(mode: str, ns_train: List[str], out: Path, steps: int, warmup: i
     config, trainer = setup_trainer(ns_train + ["--pipeline.model.rasterizer.compile", MODES[mode]], save_config=False)
     model_config = config.pipeline.model
     instrument(trainer)
+    fuse_adam_as_on_cuda(trainer)
     cuda = torch.cuda.is_available()
     result: Dict = {"mode": mode, "method": config.method_name, "torch": torch.__version__,
                     "device": torch.cuda.get_device_name() if cuda else "cpu",

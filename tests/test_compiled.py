@@ -10,7 +10,7 @@ from torch._dynamo.utils import counters
 
 from atlasgs_ns.model.anchor_field import decode_surfels, init_anchor_params
 from atlasgs_ns.model.decoders import SurfelDecoders
-from atlasgs_ns.model.structure import structure_2d_total, structure_3d_total
+from atlasgs_ns.model.structure import plane_offsets_total, structure_2d_total, structure_3d_total
 from atlasgs_ns.render.compiled import compiled, maybe_compiled
 from atlasgs_ns.render.gsplat_backend import main_pass_inputs
 from atlasgs_ns.render.interface import finish_pixels
@@ -122,6 +122,23 @@ def test_compiled_structure_terms_match_eager():
     torch.testing.assert_close(fused, eager, rtol=1e-5, atol=1e-7)
     for a, b in zip(_grads([gravity_raw, normals], eager), _grads([gravity_raw, normals], fused)):
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-7)
+    depth = (torch.rand(10, 12, 1, generator=g) + 1.0).requires_grad_()
+    depth.data[0, :3] = 0.0  # no surface there
+    viewmat = torch.eye(4)
+    viewmat[:3, :3] = R
+    K = torch.tensor([[20.0, 0, 6], [0, 20.0, 5], [0, 0, 1]])
+    valid = torch.rand(10, 12, generator=g) > 0.2
+    gravity_raw.grad = None
+    for area in (True, False):
+        args = (gravity_raw, floor, ceiling, depth, viewmat, K, pixel_probs, valid, 0.5, area)
+        eager = plane_offsets_total(*args)
+        fused = compiled(plane_offsets_total, dynamic=False)(*args)
+        torch.testing.assert_close(fused, eager, rtol=1e-5, atol=1e-7)
+        grads = _grads([floor, ceiling], fused)
+        for a, b in zip(_grads([floor, ceiling], eager), grads):
+            torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-7)
+        assert all(float(g_.abs()) > 0 for g_ in grads)
+        assert gravity_raw.grad is None and depth.grad is None  # only the offsets learn from the render
 
 
 def test_compiled_math_is_bypassed_without_gradients():

@@ -149,3 +149,30 @@ def test_compiled_code_runs_and_its_generated_kernels_are_counted():
     assert eager.compiled_kernels == 0 and fused.compiled_kernels >= 2  # forward and backward kernels
     assert fused.per_phase()["math"]["launches"] < eager.per_phase()["math"]["launches"]
     assert fused.per_phase()["backward: math"]["launches"] < eager.per_phase()["backward: math"]["launches"]
+
+
+def test_backward_phase_follows_the_operator_that_made_the_node_not_earlier_ones():
+    w = torch.rand(4, requires_grad=True)
+    plain = torch.rand(4)
+
+    def step() -> None:
+        with phase("no node"):
+            (plain * 2.0).sum()  # records the next sequence number too, but makes no autograd node
+        with phase("node"):
+            loss = (w * 3.0).sum()
+        with phase("backward"):
+            loss.backward()
+
+    phases = count_step(step).per_phase()
+    assert "backward: no node" not in phases and phases["backward: node"]["launches"] >= 1
+
+
+def test_a_fused_optimizer_step_is_one_launch_per_multi_tensor_operator():
+    params = [torch.nn.Parameter(torch.ones(3)) for _ in range(4)]
+    optimizer = torch.optim.Adam(params, fused=True)
+    for p in params:
+        p.grad = torch.ones(3)
+    optimizer.step()  # creates the state
+    counts = count_step(optimizer.step)
+    assert counts.launches_per_step() <= 3  # the fused Adam and the step counters' increment
+    assert counts.total_per_step() == 0

@@ -37,6 +37,7 @@ PYTHON_FRAME = re.compile(r"\.py\(\d+\): ")
 CUDA_LAUNCH = re.compile(r"^(cudaLaunchKernel|cuLaunchKernel|cudaLaunchKernelExC|cudaMemcpyAsync|cudaMemsetAsync|"
                          r"cudaGraphLaunch|cuLaunchKernelEx)")
 """CUDA runtime calls that put work on the GPU (profiled with CUDA activity: counted instead of leaf operators)."""
+MULTI_TENSOR = ("aten::_foreach_", "aten::_fused_")
 CUDA_SYNC = frozenset({"cudaStreamSynchronize", "cudaDeviceSynchronize", "cudaEventSynchronize"})
 
 SYNC_OPS = frozenset({
@@ -214,6 +215,11 @@ def _is_compiled_kernel(event: FunctionEvent) -> bool:
     return bool(COMPILED_KERNEL.match(event.name))
 
 
+def _is_multi_tensor(event: FunctionEvent) -> bool:
+    """torch's foreach / fused operators: one kernel over all their tensors on CUDA (a loop over them on the CPU)."""
+    return event.name.startswith(MULTI_TENSOR)
+
+
 def _computes(event: FunctionEvent) -> bool:
     return _is_compiled_kernel(event) or (_is_aten(event) and event.name not in NO_KERNEL)
 
@@ -283,11 +289,13 @@ class _Phases:
     """Phase of an event: its innermost phase range, or for backward work the forward phase of its node."""
 
     def __init__(self, events: List[FunctionEvent]):
+        # With gradients on, every forward operator records the sequence number the next autograd node will
+        # get; the one that creates the node is the last to record it (later operators see the next number).
         self.forward_phase: Dict[int, str] = {}
-        for event in events:  # forward operators that created an autograd node carry its sequence number
-            if event.sequence_nr >= 0 and not event.name.startswith(BACKWARD_NODE) and event.cpu_parent is not None:
+        for event in sorted(events, key=lambda e: e.time_range.start):
+            if event.sequence_nr >= 0 and not event.name.startswith(BACKWARD_NODE):
                 if _ancestor(event, lambda e: e.name.startswith(BACKWARD_NODE)) is None:
-                    self.forward_phase.setdefault(event.sequence_nr, self.innermost(event))
+                    self.forward_phase[event.sequence_nr] = self.innermost(event)
 
     @staticmethod
     def innermost(event: FunctionEvent) -> str:
@@ -303,6 +311,13 @@ class _Phases:
         return "backward: " + self.forward_phase.get(node.sequence_nr, "(node made before profiling)")
 
 
+def _is_cpu_launch(event: FunctionEvent, has_computing_child: set) -> bool:
+    """A generated kernel, a foreach / fused operator (not its per-tensor work) or a leaf computing operator."""
+    if not _computes(event) or _ancestor(event, _is_multi_tensor) is not None:
+        return False
+    return _is_multi_tensor(event) or id(event) not in has_computing_child
+
+
 def tally(events: Iterable[FunctionEvent], steps: int) -> StepCounts:
     """Counts launches (generated kernels and leaf computing aten operators; on a CUDA profile the runtime's
     kernel launches and copies instead) and syncs (the outermost sync operator, one inside another counting
@@ -312,7 +327,7 @@ def tally(events: Iterable[FunctionEvent], steps: int) -> StepCounts:
     cuda = any(CUDA_LAUNCH.match(e.name) for e in events)
     has_computing_child = set()  # aten operators with a computing aten descendant: their kernels are those
     for event in events:
-        if _computes(event):
+        if _computes(event) and _ancestor(event, _is_multi_tensor) is None:
             parent = event.cpu_parent
             while parent is not None and (_is_aten(parent) or _is_compiled_kernel(parent)):
                 has_computing_child.add(id(parent))
@@ -326,7 +341,7 @@ def tally(events: Iterable[FunctionEvent], steps: int) -> StepCounts:
                 counts.from_python_data[origin_of(_python_frames(event))] += 1
         if _is_compiled_kernel(event):
             counts.compiled_kernels += 1
-        launches = CUDA_LAUNCH.match(name) if cuda else _computes(event) and id(event) not in has_computing_child
+        launches = CUDA_LAUNCH.match(name) if cuda else _is_cpu_launch(event, has_computing_child)
         if launches:
             where = phases.of(event)
             counts.phases[where].launches += 1

@@ -120,22 +120,17 @@ class StructureTerms:
             planes.gravity_raw, *offsets, means, quats, probs, self.scale)
 
     def loss_offsets(self, depth: Float[Tensor, "H W 1"], world_to_camera: Float[Tensor, "4 4"],
-                     K: Float[Tensor, "3 3"], pixel_probs: Float[Tensor, "H W 4"], valid: Tensor) -> Optional[Tensor]:
+                     K: Float[Tensor, "3 3"], pixel_probs: Float[Tensor, "H W 4"], valid: Tensor,
+                     compiled: bool = False) -> Optional[Tensor]:
         """The floor / ceiling offsets' plane terms on one rendered view (plane_offsets_from == "render");
-        None when no offset is valid or the offsets learn from the surfels."""
+        None when no offset is valid or the offsets learn from the surfels; `compiled`: through torch.compile."""
         planes = self.planes
         offsets = planes.valid_offsets()
         if self.config.plane_offsets_from != "render" or not planes.gravity_ok or all(o is None for o in offsets):
             return None
-        camera_points = depth_to_points(depth.detach(), K)
-        rotation, translation = world_to_camera[:3, :3], world_to_camera[:3, 3]
-        world_points = (camera_points - translation) @ rotation  # R^T (x_cam - t), row-wise
-        probs = pixel_probs.detach()
-        probs = probs / probs.sum(-1, keepdim=True).clamp_min(1e-6)
-        valid = valid.reshape(depth.shape[:2]) & (depth.detach()[..., 0] > 0)
-        weights = footprint_weights(camera_points, valid) if self.config.plane_offsets_weighting == "area" else None
-        return plane_offset_loss_2d(planes.gravity.detach(), *offsets, world_points, probs, valid,
-                                    length_unit=self.scale, pixel_weights=weights)["total"]
+        total = maybe_compiled(plane_offsets_total, compiled, dynamic=False)
+        return total(planes.gravity_raw, *offsets, depth, world_to_camera, K, pixel_probs, valid, self.scale,
+                     self.config.plane_offsets_weighting == "area")
 
     def loss_2d(self, world_to_camera_rotation: Tensor, depth_normals: Tensor, pixel_probs: Tensor,
                 compiled: bool = False) -> Optional[Tensor]:
@@ -151,6 +146,24 @@ def structure_3d_total(gravity_raw: Float[Tensor, "3"], floor_offset: Optional[T
     """L_3D of the surfels against the planes (None offsets: term left out); tensors only, to be compiled."""
     return structure_loss_3d(F.normalize(gravity_raw, dim=0), floor_offset, ceiling_offset, means,
                              surfel_normals_world(quats), probs.detach(), length_unit=length_unit)["total"]
+
+
+def plane_offsets_total(gravity_raw: Float[Tensor, "3"], floor_offset: Optional[Tensor], ceiling_offset: Optional[Tensor],
+                        depth: Float[Tensor, "H W 1"], world_to_camera: Float[Tensor, "4 4"], K: Float[Tensor, "3 3"],
+                        pixel_probs: Float[Tensor, "H W 4"], valid: Tensor, length_unit: float,
+                        area_weighted: bool) -> Tensor:
+    """The offsets' plane terms on the rendered surface of one view (depth, gravity and probabilities detached:
+    only the offsets learn from it); tensors only, to be compiled."""
+    camera_points = depth_to_points(depth.detach(), K)
+    rotation, translation = world_to_camera[:3, :3], world_to_camera[:3, 3]
+    world_points = (camera_points - translation) @ rotation  # R^T (x_cam - t), row-wise
+    probs = pixel_probs.detach()
+    probs = probs / probs.sum(-1, keepdim=True).clamp_min(1e-6)
+    valid = valid.reshape(depth.shape[:2]) & (depth.detach()[..., 0] > 0)
+    weights = footprint_weights(camera_points, valid) if area_weighted else None
+    gravity = F.normalize(gravity_raw.detach(), dim=0)
+    return plane_offset_loss_2d(gravity, floor_offset, ceiling_offset, world_points, probs, valid,
+                                length_unit=length_unit, pixel_weights=weights)["total"]
 
 
 def structure_2d_total(gravity_raw: Float[Tensor, "3"], world_to_camera_rotation: Float[Tensor, "3 3"],
