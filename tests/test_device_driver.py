@@ -13,7 +13,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 DRIVER = REPO / "benchmarks" / "device" / "gpu.sh"
-SUBCOMMANDS = ("setup", "smoke", "quick", "compare", "quality", "pair", "seeds", "long", "speed", "ab", "one-call", "urban")
+SUBCOMMANDS = ("setup", "smoke", "quick", "compare", "quality", "pair", "seeds", "long", "speed", "ab", "one-call", "urban",
+               "counts")
 
 
 def _run(*args: str, env: dict | None = None, dry: bool = True) -> subprocess.CompletedProcess:
@@ -77,6 +78,8 @@ def test_pair_trains_each_method_alone_with_the_time_left():
                              "--methods atlasgs-urban splatfacto atlasgs-urban-no-structure"]),
     (("speed", "S", "60", "70"), ["profile_now.json", "profile_before.json", "--max-num-iterations 70"]),
     (("ab", "S", "50"), ["--steps 50", "profile_A.json", "--fast", "profile_B.json", "--slow"]),
+    (("counts", "S", "40"), ["step_proxy.py --out /tmp/counts -- atlasgs --data S --max-num-iterations 40",
+                             "counts.tgz"]),
     (("one-call", "S", "80", "90", "atlasgs"), ["profile.json", "--methods splatfacto", "--methods atlasgs",
                                                  "profile_separate.json", "profile_before.json", "profile_eager.json",
                                                  "rasterizer_speed.py"]),

@@ -15,13 +15,14 @@ from pytorch_msssim import SSIM
 from torch import Tensor, nn
 
 from atlasgs_ns.engine import distributed
+from atlasgs_ns.render.compiled import maybe_compiled
 from atlasgs_ns.data.contract import resolve_scene_kind
 from atlasgs_ns.data.scene_metadata import scene_metadata
 from atlasgs_ns.model import losses
 from atlasgs_ns.model.anchor_field import decode_surfels, frustum_anchor_mask, init_anchor_params
 from atlasgs_ns.model.cameras import to_surfel_camera
 from atlasgs_ns.model.decoders import SurfelDecoders
-from atlasgs_ns.model.depth_planes import PLANE_CHANNELS, surfel_inverse_depth_planes
+from atlasgs_ns.model.depth_planes import PLANE_CHANNELS, pixel_outputs, surfel_channels
 from atlasgs_ns.model.growth_strategy import GrowthPass, GrowthStrategy
 from atlasgs_ns.model.image_metrics import ImageMetrics
 from atlasgs_ns.model.optimizer_ops import sync_optimizer_params
@@ -30,7 +31,6 @@ from atlasgs_ns.model.structure import StructureConfig, StructureTerms, build_pl
 from atlasgs_ns.model.visualise import semantic_colormap
 from atlasgs_ns.model.voxel_grid import unique_voxel_centres
 from atlasgs_ns.render import RasterizerConfig, rasterize_surfels
-from atlasgs_ns.render.projection import pixel_grid
 
 
 @dataclass
@@ -207,33 +207,25 @@ class AtlasGSModel(Model):
     def get_outputs(self, camera: Cameras) -> Dict[str, Tensor]:  # type: ignore[override]
         if not isinstance(camera, Cameras):
             raise TypeError("AtlasGSModel renders nerfstudio Cameras, not ray bundles")
-        cam = to_surfel_camera(camera.to(self.device))
         compiled = self.config.rasterizer.compile
+        cam = to_surfel_camera(camera.to(self.device), compiled=compiled)
         selected = frustum_anchor_mask(self.anchor_params["anchors"], cam.viewmat, cam.K, cam.width, cam.height,
                                        self.config.near_plane, self.config.frustum_margin, compiled=compiled)
         centre = camera.camera_to_worlds.reshape(3, 4)[:, 3].to(self.device)
         surfels = decode_surfels(self.anchor_params, self.decoders, centre, selected, compiled=compiled)
         background = self._background(self.device)
-        semantic_probs = torch.softmax(surfels.semantic_logits, dim=-1)
-        planes = self._depth_active()
-        colors, full_background = surfels.colors, background
-        if planes:  # blended per pixel with the colours: sum_i w_i r_i (and sum_i w_i q_i, see PLANE_CHANNELS)
-            colors = torch.cat([colors, surfel_inverse_depth_planes(surfels.means, surfels.quats, cam.viewmat, cam.K)], -1)
-            full_background = torch.cat([background, background.new_zeros(PLANE_CHANNELS)])
+        planes = self._depth_active()  # blended per pixel with the colours: sum_i w_i r_i
+        colors, semantic_probs = maybe_compiled(surfel_channels, compiled, dynamic=True)(
+            surfels.colors, surfels.semantic_logits, surfels.means, surfels.quats, cam.viewmat, cam.K, planes)
+        full_background = torch.cat([background, background.new_zeros(PLANE_CHANNELS)]) if planes else background
         out = rasterize_surfels(
             surfels.means, surfels.quats, surfels.scales, surfels.opacities, colors, cam,
             near=self.config.near_plane, background=full_background,
             detached_features=semantic_probs, need_median=not self.training,
             need_distortion=not self.training or self._distortion_active(), config=self.config.rasterizer,
         )
-        rgb = out.features[..., :3]
-        prior_depth = out.depth  # what the depth loss penalises
-        if planes:
-            pixels = pixel_grid(rgb.shape[0], rgb.shape[1], rgb)
-            inverse_depth = (out.features[..., 3:6] * pixels).sum(-1, keepdim=True)
-            has = inverse_depth > 1e-12  # out.depth's value, with the gradient of the planes
-            prior_depth = torch.where(has, out.alpha / torch.where(has, inverse_depth, torch.ones_like(inverse_depth)),
-                                      torch.zeros_like(inverse_depth))
+        rgb, plane_depth = maybe_compiled(pixel_outputs, compiled, dynamic=False)(out.features, out.alpha, planes)
+        prior_depth = out.depth if plane_depth is None else plane_depth  # what the depth loss penalises
         alpha = out.alpha
         semantics = out.detached_features
         if self.training:
@@ -245,7 +237,7 @@ class AtlasGSModel(Model):
             extra = {"normals_rgb": F.normalize(out.normals, dim=-1) * 0.5 + 0.5,
                      "semantics_colormap": semantic_colormap(semantics, alpha)}
         return {
-            "rgb": rgb.clamp(0.0, 1.0),
+            "rgb": rgb,
             "depth": out.depth,
             "depth_median": out.depth_median,
             "prior_depth": prior_depth,
@@ -307,7 +299,8 @@ class AtlasGSModel(Model):
         index = batch.get("image_idx")
         if index is None or not self.training:  # eval: other images
             return {}
-        index = torch.as_tensor(index, device=self.prior_scale_shift.device).reshape(-1)[0]
+        # a Python int (a device tensor as index would be read back by the host)
+        index = index if isinstance(index, int) else int(torch.as_tensor(index).reshape(-1)[0])
         return {"fixed_scale_shift": self.prior_scale_shift[index], "fixed_usable": self.prior_aligned[index]}
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
@@ -350,7 +343,8 @@ class AtlasGSModel(Model):
             if l3d is not None:
                 out["structure_3d_loss"] = weight * l3d
             offsets = terms.loss_offsets(outputs["depth"], outputs["world_to_camera"], outputs["intrinsics"],
-                                         outputs["semantics_probs"], outputs["accumulation"].detach() > 0.5)
+                                         outputs["semantics_probs"], outputs["accumulation"].detach() > 0.5,
+                                         compiled=self.config.rasterizer.compile)
             if offsets is not None:
                 out["structure_plane_offsets_loss"] = weight * offsets
         if terms.active_2d(self.step):

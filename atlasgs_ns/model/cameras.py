@@ -6,6 +6,9 @@ from typing import Tuple
 
 import torch
 from nerfstudio.cameras.cameras import Cameras
+from torch import Tensor
+
+from atlasgs_ns.render.compiled import maybe_compiled
 
 from atlasgs_ns.render.types import SurfelCamera
 
@@ -22,19 +25,29 @@ def image_size(camera: Cameras) -> Tuple[int, int]:
     return int(camera.width.reshape(())), int(camera.height.reshape(()))
 
 
-def to_surfel_camera(camera: Cameras, camera_to_world=None) -> SurfelCamera:
-    """One nerfstudio camera (OpenGL c2w, normalised frame) as an OpenCV world->camera SurfelCamera."""
-    if camera.shape not in ((), (1,)):
-        raise ValueError(f"expected a single camera, got shape {tuple(camera.shape)}")
-    c2w = (camera.camera_to_worlds if camera_to_world is None else camera_to_world).reshape(3, 4)
+def camera_matrices(c2w: Tensor, fx: Tensor, fy: Tensor, cx: Tensor, cy: Tensor) -> Tuple[Tensor, Tensor]:
+    """(OpenCV world->camera [4, 4], intrinsics [3, 3]) of an OpenGL camera-to-world [3, 4] and its pinhole
+    parameters (any shape of one element); tensors only, so that training steps compile it."""
+    c2w = c2w.reshape(3, 4)
     c2w_cv = torch.eye(4, device=c2w.device, dtype=c2w.dtype)
     c2w_cv[:3, :4] = c2w
     c2w_cv[:3, 1:3] = -c2w_cv[:3, 1:3]  # OpenGL (y up, z back) -> OpenCV (y down, z forward)
     viewmat = torch.linalg.inv_ex(c2w_cv).inverse  # linalg.inv would read its error code back from the device
     K = torch.eye(3, device=c2w.device, dtype=c2w.dtype)
-    K[0, 0] = camera.fx.reshape(())
-    K[1, 1] = camera.fy.reshape(())
-    K[0, 2] = camera.cx.reshape(())
-    K[1, 2] = camera.cy.reshape(())
+    K[0, 0] = fx.reshape(())
+    K[1, 1] = fy.reshape(())
+    K[0, 2] = cx.reshape(())
+    K[1, 2] = cy.reshape(())
+    return viewmat, K
+
+
+def to_surfel_camera(camera: Cameras, camera_to_world=None, compiled: bool = False) -> SurfelCamera:
+    """One nerfstudio camera (OpenGL c2w, normalised frame) as an OpenCV world->camera SurfelCamera
+    (`compiled`: its matrices through torch.compile in training steps)."""
+    if camera.shape not in ((), (1,)):
+        raise ValueError(f"expected a single camera, got shape {tuple(camera.shape)}")
+    c2w = camera.camera_to_worlds if camera_to_world is None else camera_to_world
+    matrices = maybe_compiled(camera_matrices, compiled, dynamic=False)
+    viewmat, K = matrices(c2w, camera.fx, camera.fy, camera.cx, camera.cy)
     width, height = image_size(camera)
     return SurfelCamera(viewmat=viewmat, K=K, width=width, height=height)

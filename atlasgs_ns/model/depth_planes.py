@@ -16,7 +16,7 @@ from jaxtyping import Float
 from torch import Tensor
 
 from atlasgs_ns.render.device_values import small_constant
-from atlasgs_ns.render.projection import inverse_depth_square_coeffs, quat_to_rotmat
+from atlasgs_ns.render.projection import inverse_depth_square_coeffs, pixel_grid, quat_to_rotmat
 
 MIN_GRAZING_COS = 0.05
 """Surfels seen closer to edge-on than this (|cos| of the angle between the normal and the ray to the
@@ -40,3 +40,32 @@ def surfel_inverse_depth_planes(
     n = torch.where(edge_on, small_constant([0.0, 0.0, 1.0], n).expand_as(n), n)
     r = (n @ torch.linalg.inv_ex(K.detach()).inverse.to(n)) / (n * mu).sum(-1, keepdim=True)
     return torch.cat([r, inverse_depth_square_coeffs(r)], dim=-1)
+
+
+def surfel_channels(
+    colors: Float[Tensor, "N 3"], semantic_logits: Float[Tensor, "N C"], means: Float[Tensor, "N 3"],
+    quats: Float[Tensor, "N 4"], viewmat: Float[Tensor, "4 4"], K: Float[Tensor, "3 3"], with_planes: bool,
+) -> tuple[Float[Tensor, "N D"], Float[Tensor, "N C"]]:
+    """(the rasterized channels: colours, then the inverse-depth planes `with_planes`; class probabilities):
+    the per-surfel math between decoding and rasterizing, tensors only, so that training steps compile it."""
+    probs = torch.softmax(semantic_logits, dim=-1)
+    if not with_planes:
+        return colors, probs
+    return torch.cat([colors, surfel_inverse_depth_planes(means, quats, viewmat, K)], -1), probs
+
+
+def pixel_outputs(
+    features: Float[Tensor, "H W D"], alpha: Float[Tensor, "H W 1"], with_planes: bool
+) -> tuple[Float[Tensor, "H W 3"], Float[Tensor, "H W 1"] | None]:
+    """(the image clamped to [0, 1]; the depth the prior supervises, alpha / sum_i w_i r_i . P from the blended
+    planes, or None without planes): the per-pixel math after rasterizing, tensors only, so that training steps
+    compile it. Its value is the rasterizer's depth, its gradient that of the planes."""
+    rgb = features[..., :3]
+    if not with_planes:
+        return rgb.clamp(0.0, 1.0), None
+    pixels = pixel_grid(rgb.shape[0], rgb.shape[1], rgb)
+    inverse_depth = (features[..., 3:6] * pixels).sum(-1, keepdim=True)
+    has = inverse_depth > 1e-12
+    depth = torch.where(has, alpha / torch.where(has, inverse_depth, torch.ones_like(inverse_depth)),
+                        torch.zeros_like(inverse_depth))
+    return rgb.clamp(0.0, 1.0), depth

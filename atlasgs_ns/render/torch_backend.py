@@ -22,12 +22,16 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
+from atlasgs_ns.render.compiled import maybe_compiled
+
 from .projection import (
     ALPHA_MAX,
     ALPHA_MIN,
     FILTER_INV_SQUARE,
     TILE_SIZE,
     TRANSMITTANCE_MIN,
+    homography_and_inverse_depth,
+    perturb_centre,
 )
 from .config import RasterizerConfig
 from .torch_composite import CompositeResult, TileBins, composite_tiles_fused
@@ -188,6 +192,19 @@ def composite_tiles_autograd(
     )
 
 
+def composite_inputs(
+    ray_transforms: Float[Tensor, "N 3 3"], densify: Float[Tensor, "N 2"], features: Float[Tensor, "N C"],
+    normals: Float[Tensor, "N 3"],
+) -> tuple[Float[Tensor, "N 3 3"], Float[Tensor, "N 3"], Float[Tensor, "N D"]]:
+    """(homographies carrying the densification perturbation, inverse-depth planes, composited channels:
+    ones, features, normals, planes): the per-surfel math between projection and compositing, tensors only,
+    so that training steps compile it."""
+    T = perturb_centre(ray_transforms, densify)
+    W, inv_depth = homography_and_inverse_depth(T)
+    ones = features.new_ones(features.shape[0], 1)
+    return W, inv_depth, torch.cat([ones, features, normals, inv_depth], dim=-1)
+
+
 def rasterize_torch(
     means: Float[Tensor, "N 3"],
     quats: Float[Tensor, "N 4"],
@@ -205,7 +222,7 @@ def rasterize_torch(
     config: Optional[RasterizerConfig] = None,
 ) -> "RawRender":
     """Torch backend of `rasterize_surfels` (reads config.chunk, radius_clip, composite, max_pairs)."""
-    from .projection import homography_and_inverse_depth, perturb_centre, project_surfels
+    from .projection import project_surfels
     from .types import RawRender
 
     config = config or RasterizerConfig()
@@ -213,12 +230,10 @@ def rasterize_torch(
     proj = project_surfels(means, quats, scales, viewmat, K, width, height, near, far, config.radius_clip)
     densify = torch.zeros(means.shape[0], 2, dtype=means.dtype, device=means.device,
                           requires_grad=torch.is_grad_enabled())
-    T = perturb_centre(proj.ray_transforms, densify)
-    W, inv_depth = homography_and_inverse_depth(T)
+    prepare = maybe_compiled(composite_inputs, config.compile, dynamic=True)
+    W, inv_depth, channels = prepare(proj.ray_transforms, densify, features, proj.normals)
     bins = bin_surfels_to_tiles(proj.means2d.detach(), proj.radii, proj.depths.detach(), width, height)
     C = features.shape[1]
-    parts = [opacities.new_ones(means.shape[0], 1), features, proj.normals, inv_depth]
-    channels = torch.cat(parts, dim=-1)
     args = (W, proj.means2d, opacities, channels, proj.depths, bins, width, height)
     if composite == "fused":
         comp = composite_tiles_fused(*args, detached_channels=detached_features,

@@ -43,6 +43,9 @@ usage: bash benchmarks/device/gpu.sh [--dry-run] SUBCOMMAND ARGS...
                                              (25 cm), ground and facade directions; results.json and table.md.
                                              Env: KEEP="METHOD..." (as for quality), CONCURRENT=1 (the
                                              methods all at once: contended times, about half the call)
+  counts SCENE [STEPS=1000] [TIMEOUT_S=300]  kernel launches and host syncs per steady step, per phase, compiled and
+                                             eager (benchmarks/step_proxy.py on the GPU preset: the CUDA runtime's
+                                             calls, the schedule scaled to STEPS); counts.tgz
   help                                       this text
 
 METHOD and VARIANTS are benchmarks/compare_methods.py names; SCENE a scene folder (e.g. .device/scenes/full);
@@ -357,11 +360,20 @@ cmd_urban() {
   [ -z "$KEEP" ] || python3 benchmarks/device/keep_checkpoints.py /tmp/runs_urban "$OUT/checkpoints.tgz" $KEEP
 }
 
+cmd_counts() {
+  local scene=${1:?scene} steps=${2:-1000} limit=${3:-300}
+  gpu_info
+  timeout "$limit" python3 benchmarks/step_proxy.py --out /tmp/counts -- atlasgs --data "$scene" \
+    --max-num-iterations "$steps" --output-dir /tmp/runs_counts --vis tensorboard > "$OUT/counts.log" 2>&1
+  errors_of "$OUT/counts.log"; cp /tmp/counts/tables.md "$OUT/" 2>/dev/null; head -40 /tmp/counts/tables.md 2>/dev/null
+  pack_compare_results counts.tgz 'counts/*.json'
+}
+
 # ------------------------------------------------------------------------------------------- dispatch
 command=${1:-help}; shift 2>/dev/null
 case "$command" in
   help|-h|--help) usage; exit 0 ;;
-  setup|smoke|quick|compare|quality|pair|seeds|long|speed|ab|urban) handler=cmd_$command ;;
+  setup|smoke|quick|compare|quality|pair|seeds|long|speed|ab|urban|counts) handler=cmd_$command ;;
   one-call) handler=cmd_one_call ;;
   *) echo "gpu.sh: unknown subcommand '$command'" >&2; usage >&2; exit 2 ;;
 esac
