@@ -16,6 +16,7 @@ phase run first (compilation, Adam's state), then `--steps` steps are counted by
 torch rasterizer's projection, tile binning and compositing, which gsplat's CUDA kernels do on the GPU presets
 (a handful of launches, and one read-back of the intersection count inside gsplat's tile binning); the step
 outside them is what this project's code launches on any backend.
+Then it counts whole-camera renders without gradients (viewer, ns-eval, export) the same way, per frame.
 Writes DIR/<mode>.json and DIR/tables.md, and prints the tables. On a GPU machine it counts the CUDA runtime's
 launch and synchronisation calls instead (atlasgs_ns.bench.step_counts), for any preset.
 """
@@ -161,8 +162,32 @@ def measure_one(mode: str, ns_train: List[str], out: Path, steps: int, warmup: i
         print(f"{mode} {name}: steps {measured}, {counts['launches_per_step']:g} launches "
               f"({counts['outside_core']['launches']:g} outside the core), {counts['syncs_per_step']:g} syncs "
               f"({counts['outside_core']['syncs']:g} outside the core)", flush=True)
+    result["render"] = measure_render(trainer, steps, cuda)
+    r = result["render"]
+    print(f"{mode} render (no gradients): {r['launches_per_step']:g} launches "
+          f"({r['outside_core']['launches']:g} outside the core), {r['syncs_per_step']:g} syncs "
+          f"({r['outside_core']['syncs']:g} outside the core) per frame", flush=True)
     out.write_text(json.dumps(result, indent=1) + "\n")
     return result
+
+
+def measure_render(trainer, frames: int, cuda: bool) -> Dict:
+    """Launches and syncs per frame of a whole-camera render without gradients (viewer, ns-eval, export), over
+    `frames` training views after one warm-up frame."""
+    from atlasgs_ns.bench.step_counts import count_step
+
+    pipeline = trainer.pipeline
+    cameras = pipeline.datamanager.train_dataset.cameras
+    render = lambda i: pipeline.model.get_outputs_for_camera(cameras[i : i + 1].to(pipeline.device))
+    pipeline.eval()
+    try:
+        render(0)
+        counts = count_step(lambda: [render(i % len(cameras)) for i in range(1, frames + 1)], steps=frames,
+                            cuda=cuda).as_dict()
+    finally:
+        pipeline.train()
+    counts["outside_core"] = outside_core(counts)
+    return counts
 
 
 def tables(results: Dict[str, Dict]) -> str:
@@ -196,6 +221,23 @@ def tables(results: Dict[str, Dict]) -> str:
                              "|---|---|---|---|\n" + "\n".join(
                                  f"| {r['op']} | {r['phase']} | {r['per_step']:g} | {r['origin']} |" for r in rows))
         parts.append("")
+    if all("render" in results[m] for m in labels):
+        parts.append("### render without gradients, per frame\n")
+        per = {m: results[m]["render"] for m in labels}
+        names = sorted({p for v in per.values() for p in v["phases"]},
+                       key=lambda p: (CORE_PREFIX in p, -max(v["phases"].get(p, {}).get("launches", 0)
+                                                             for v in per.values())))
+        lines = ["| phase | " + " | ".join(f"{m} launches | {m} syncs" for m in labels) + " |",
+                 "|---|" + "---|---|" * len(labels)]
+        for p in names:
+            cells = [f"{v['phases'].get(p, {}).get('launches', 0):g} | {v['phases'].get(p, {}).get('syncs', 0):g}"
+                     for v in per.values()]
+            lines.append(f"| {p} | " + " | ".join(cells) + " |")
+        lines.append("| **outside the raster core** | " + " | ".join(
+            f"**{v['outside_core']['launches']:g}** | **{v['outside_core']['syncs']:g}**" for v in per.values()) + " |")
+        lines.append("| whole frame | " + " | ".join(
+            f"{v['launches_per_step']:g} | {v['syncs_per_step']:g}" for v in per.values()) + " |")
+        parts.append("\n".join(lines))
     return "\n".join(parts)
 
 

@@ -141,11 +141,13 @@ def test_compiled_structure_terms_match_eager():
         assert gravity_raw.grad is None and depth.grad is None  # only the offsets learn from the render
 
 
-def test_compiled_math_is_bypassed_without_gradients():
+def test_per_pixel_math_is_bypassed_without_gradients_and_per_surfel_math_is_not():
     assert maybe_compiled(finish_pixels, True, dynamic=False) is not finish_pixels
     with torch.no_grad():  # the viewer: any resolution, no compile per size
         assert maybe_compiled(finish_pixels, True, dynamic=False) is finish_pixels
+        assert maybe_compiled(main_pass_inputs, True, dynamic=True) is not main_pass_inputs  # any surfel count
     assert maybe_compiled(finish_pixels, False, dynamic=False) is finish_pixels
+    assert maybe_compiled(main_pass_inputs, False, dynamic=True) is main_pass_inputs
 
 
 def test_compiled_frustum_selection_matches_eager():

@@ -16,30 +16,28 @@ from jaxtyping import Float
 from torch import Tensor
 
 from atlasgs_ns.render.device_values import small_constant
-from atlasgs_ns.render.projection import inverse_depth_square_coeffs, pixel_grid, quat_to_rotmat
+from atlasgs_ns.render.projection import pixel_grid, quat_to_rotmat
 
 MIN_GRAZING_COS = 0.05
 """Surfels seen closer to edge-on than this (|cos| of the angle between the normal and the ray to the
 centre) get the fronto-parallel plane through their centre: their exact plane meets the pixel rays
 anywhere, and its inverse depth divides by almost zero."""
 
-PLANE_CHANNELS = 9
-"""r (3), what the depth loss uses, and its square coefficients (6), blended but unused: leaving them out changes
-the compositor's float sums, so it waits for a change that may move the training reference."""
+PLANE_CHANNELS = 3
+"""r (3), the inverse-depth plane the depth loss blends."""
 
 
 def surfel_inverse_depth_planes(
     means: Float[Tensor, "N 3"], quats: Float[Tensor, "N 4"], viewmat: Float[Tensor, "4 4"], K: Float[Tensor, "3 3"]
-) -> Float[Tensor, "N 9"]:
-    """[r, inverse_depth_square_coeffs(r)] per surfel, differentiable in `means` only."""
+) -> Float[Tensor, "N 3"]:
+    """r per surfel (1 / z(P) = r . P), differentiable in `means` only."""
     R_cw, t = viewmat[:3, :3], viewmat[:3, 3]
     mu = means @ R_cw.T + t
     n = quat_to_rotmat(quats.detach())[:, :, 2] @ R_cw.T.detach()  # normals, camera frame
     facing = (n * mu.detach()).sum(-1, keepdim=True)
     edge_on = facing.abs() < MIN_GRAZING_COS * mu.detach().norm(dim=-1, keepdim=True)
     n = torch.where(edge_on, small_constant([0.0, 0.0, 1.0], n).expand_as(n), n)
-    r = (n @ torch.linalg.inv_ex(K.detach()).inverse.to(n)) / (n * mu).sum(-1, keepdim=True)
-    return torch.cat([r, inverse_depth_square_coeffs(r)], dim=-1)
+    return (n @ torch.linalg.inv_ex(K.detach()).inverse.to(n)) / (n * mu).sum(-1, keepdim=True)
 
 
 def surfel_channels(

@@ -1,9 +1,10 @@
 """torch.compile for the small-tensor math around the rasterizer, built once per function.
 
 A training step is bound by the host launching many small kernels: compiling the per-surfel and per-pixel
-math fuses them, forward and backward. Used for training steps only
-(`torch.is_grad_enabled()`): the viewer renders at any resolution, and each new size of a statically
-compiled function would compile again.
+math fuses them, forward and backward. Per-surfel functions (symbolic sizes) run compiled in renders without
+gradients too (viewer, ns-eval, export: the same path as training); per-pixel ones only in training steps
+(`torch.is_grad_enabled()`): the viewer renders at any resolution, and each new size of a statically compiled
+function would compile again.
 """
 
 from __future__ import annotations
@@ -27,5 +28,6 @@ def compiled(fn: Callable, dynamic: bool) -> Callable:
 
 
 def maybe_compiled(fn: Callable, enabled: bool, dynamic: bool) -> Callable:
-    """The compiled `fn` when enabled and gradients are on (a training step), else `fn` itself."""
-    return compiled(fn, dynamic) if enabled and torch.is_grad_enabled() else fn
+    """The compiled `fn` when enabled, for a dynamic `fn` always and for a static one in training steps
+    (gradients on); else `fn` itself."""
+    return compiled(fn, dynamic) if enabled and (dynamic or torch.is_grad_enabled()) else fn

@@ -23,9 +23,10 @@ class RasterizerConfig:
     compile: bool = False
     """torch.compile the small-tensor math of a training step: around the rasterizer kernels (gsplat's
     ray-transform and channel preparation, both backends' per-pixel finish) and, in the model, the frustum
-    selection, decoding, structure terms and image-space losses. Training steps only (gradients on): renders
-    without gradients (viewer, evaluation, export) stay eager, so no resolution triggers a compile. Costs
-    compile time at the first steps; needs a C++/Triton toolchain."""
+    selection, decoding, structure terms and image-space losses. Renders without gradients (viewer, evaluation,
+    export) run the per-surfel functions compiled too and the per-pixel ones eagerly, so that no resolution
+    triggers a compile. Costs compile time at the first steps and the first render; needs a C++/Triton
+    toolchain."""
     radius_clip: float = 0.0
     """Skip surfels whose screen radius (pixels) is at most this (both backends)."""
     chunk: int = 64

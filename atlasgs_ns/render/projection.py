@@ -132,23 +132,6 @@ def homography_and_inverse_depth(
     return W, inv_depth
 
 
-def inverse_depth_square_coeffs(inv_depth: Float[Tensor, "N 3"]) -> Float[Tensor, "N 6"]:
-    """Coefficients q of (1 / z(P))^2 = (r . P)^2 as six products, so that blending them per pixel gives
-    sum_i w_i / z_i^2 exactly (see `contract_inverse_depth_square`)."""
-    r0, r1, r2 = inv_depth.unbind(-1)
-    return torch.stack([r0 * r0, r1 * r1, r2 * r2, 2 * r0 * r1, 2 * r0 * r2, 2 * r1 * r2], dim=-1)
-
-
-def contract_inverse_depth_square(
-    coeffs: Float[Tensor, "H W 6"], pixels: Float[Tensor, "H W 3"]
-) -> Float[Tensor, "H W 1"]:
-    """sum_i w_i (r_i . P)^2 from the blended `inverse_depth_square_coeffs` and pixels P = (x, y, 1)."""
-    x, y = pixels[..., 0], pixels[..., 1]
-    q = coeffs.unbind(-1)
-    value = q[0] * x * x + q[1] * y * y + q[2] + q[3] * x * y + q[4] * x + q[5] * y
-    return value[..., None]
-
-
 def pixel_grid(height: int, width: int, like: Tensor) -> Float[Tensor, "H W 3"]:
     """Homogeneous pixel centres (x + 0.5, y + 0.5, 1)."""
     ys, xs = torch.meshgrid(
