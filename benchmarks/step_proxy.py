@@ -178,7 +178,7 @@ def measure_render(trainer, frames: int, cuda: bool) -> Dict:
 
     pipeline = trainer.pipeline
     cameras = pipeline.datamanager.train_dataset.cameras
-    render = lambda i: pipeline.model.get_outputs_for_camera(cameras[i : i + 1].to(pipeline.device))
+    render = lambda i: pipeline.model.get_outputs_for_camera(cameras[i : i + 1])  # the model moves it
     pipeline.eval()
     try:
         render(0)

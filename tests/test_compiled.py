@@ -160,3 +160,51 @@ def test_compiled_frustum_selection_matches_eager():
         eager = frustum_anchor_mask(anchors, viewmat, K, 64, 48, near=0.01)
         fused = frustum_anchor_mask(anchors, viewmat, K, 64, 48, near=0.01, compiled=True)
         assert 0 < int(eager.sum()) < count and torch.equal(fused, eager)
+
+
+def test_compiled_model_step_math_matches_eager():
+    """The per-surfel channels, the planes' per-pixel depth, the camera matrices and the torch backend's
+    compositing inputs: compiled as in a training step, the values and gradients of the eager functions."""
+    from atlasgs_ns.model.cameras import camera_matrices
+    from atlasgs_ns.model.depth_planes import pixel_outputs, surfel_channels
+    from atlasgs_ns.render.torch_backend import composite_inputs
+
+    g = torch.Generator().manual_seed(5)
+    n = 70
+    colors, logits = torch.rand(n, 3, generator=g).requires_grad_(), torch.randn(n, 4, generator=g).requires_grad_()
+    means = (torch.randn(n, 3, generator=g) + torch.tensor([0.0, 0.0, 4.0])).requires_grad_()
+    quats = torch.randn(n, 4, generator=g).requires_grad_()
+    viewmat, K = torch.eye(4), torch.tensor([[30.0, 0, 8], [0, 30.0, 6], [0, 0, 1]])
+    for planes in (True, False):
+        args = (colors, logits, means, quats, viewmat, K, planes)
+        eager, fused = surfel_channels(*args), compiled(surfel_channels, dynamic=True)(*args)
+        for a, b in zip(eager, fused):
+            torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
+        leaves = [colors, logits, means] if planes else [colors, logits]
+        weight = torch.randn(n, eager[0].shape[1], generator=g)
+        for a, b in zip(_grads(leaves, (eager[0] * weight).sum() + eager[1][:, 1].sum()),
+                        _grads(leaves, (fused[0] * weight).sum() + fused[1][:, 1].sum())):
+            torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-6)
+    features = torch.rand(12, 16, 6, generator=g).requires_grad_()
+    alpha = torch.rand(12, 16, 1, generator=g).requires_grad_()
+    eager, fused = pixel_outputs(features, alpha, True), compiled(pixel_outputs, dynamic=False)(features, alpha, True)
+    for a, b in zip(eager, fused):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
+    for a, b in zip(_grads([features, alpha], eager[1].sum() + eager[0].sum()),
+                    _grads([features, alpha], fused[1].sum() + fused[0].sum())):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+    c2w = torch.cat([torch.linalg.qr(torch.randn(3, 3, generator=g))[0], torch.rand(3, 1, generator=g)], 1)[None]
+    focal = [torch.tensor([[v]]) for v in (30.0, 31.0, 8.0, 6.0)]
+    for a, b in zip(camera_matrices(c2w, *focal), compiled(camera_matrices, dynamic=False)(c2w, *focal)):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
+    T = (torch.randn(n, 3, 3, generator=g) + 3 * torch.eye(3)).requires_grad_()
+    densify = torch.zeros(n, 2, requires_grad=True)
+    normals = F.normalize(torch.randn(n, 3, generator=g), dim=-1)
+    eager = composite_inputs(T, densify, colors, normals)
+    fused = compiled(composite_inputs, dynamic=True)(T, densify, colors, normals)
+    for a, b in zip(eager, fused):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
+    weight = torch.randn(*eager[2].shape, generator=g)
+    for a, b in zip(_grads([T, densify, colors], (eager[2] * weight).sum()),
+                    _grads([T, densify, colors], (fused[2] * weight).sum())):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)

@@ -76,7 +76,7 @@ def test_surfel_camera_from_host_image_size_reads_nothing_back():
     camera.metadata = {HOST_IMAGE_SIZE: (64, 48)}
     cam = to_surfel_camera(camera)
     with_size = count_step(lambda: to_surfel_camera(camera))
-    assert plain.total_per_step() == 2.0  # int(width), int(height)
+    assert plain.total_per_step() == 1.0  # width and height in one read
     assert with_size.total_per_step() == 0.0
     assert (cam.width, cam.height) == (64, 48)
 
@@ -176,3 +176,14 @@ def test_a_fused_optimizer_step_is_one_launch_per_multi_tensor_operator():
     counts = count_step(optimizer.step)
     assert counts.launches_per_step() <= 3  # the fused Adam and the step counters' increment
     assert counts.total_per_step() == 0
+
+
+def test_a_render_camera_on_the_host_keeps_its_size_and_reads_nothing_back_when_rendered():
+    from nerfstudio.cameras.cameras import Cameras
+
+    from atlasgs_ns.model.cameras import HOST_IMAGE_SIZE, on_device_with_host_size, to_surfel_camera
+
+    camera = Cameras(camera_to_worlds=torch.eye(4)[None, :3], fx=50.0, fy=50.0, cx=32.0, cy=24.0, width=64, height=48)
+    moved = on_device_with_host_size(camera, "cpu")
+    assert moved.metadata[HOST_IMAGE_SIZE] == (64, 48)
+    assert count_step(lambda: to_surfel_camera(moved)).total_per_step() == 0.0

@@ -20,7 +20,7 @@ from atlasgs_ns.data.contract import resolve_scene_kind
 from atlasgs_ns.data.scene_metadata import scene_metadata
 from atlasgs_ns.model import losses
 from atlasgs_ns.model.anchor_field import decode_surfels, frustum_anchor_mask, init_anchor_params
-from atlasgs_ns.model.cameras import to_surfel_camera
+from atlasgs_ns.model.cameras import on_device_with_host_size, to_surfel_camera
 from atlasgs_ns.model.decoders import SurfelDecoders
 from atlasgs_ns.model.depth_planes import PLANE_CHANNELS, pixel_outputs, surfel_channels
 from atlasgs_ns.model.growth_strategy import GrowthPass, GrowthStrategy
@@ -253,7 +253,7 @@ class AtlasGSModel(Model):
     @torch.no_grad()
     def get_outputs_for_camera(self, camera: Cameras, obb_box=None) -> Dict[str, Tensor]:  # type: ignore[override]
         """Renders a whole camera at once (viewer, ns-render, ns-eval)."""
-        return self.get_outputs(camera.to(self.device))
+        return self.get_outputs(on_device_with_host_size(camera, self.device))
 
     # ------------------------------------------------------------------------------- anchor refining
     @torch.no_grad()

@@ -18,11 +18,21 @@ own width and height live on the device, and reading them back would make the ho
 
 
 def image_size(camera: Cameras) -> Tuple[int, int]:
-    """(width, height) of a single camera, from its host-side metadata when it has them."""
+    """(width, height) of a single camera, from its host-side metadata when it has them, else in one read."""
     size = (camera.metadata or {}).get(HOST_IMAGE_SIZE)
     if size is not None:
         return int(size[0]), int(size[1])
-    return int(camera.width.reshape(())), int(camera.height.reshape(()))
+    width, height = torch.cat([camera.width.reshape(1), camera.height.reshape(1)]).tolist()
+    return int(width), int(height)
+
+
+def on_device_with_host_size(camera: Cameras, device) -> Cameras:
+    """`camera` moved to `device`, its (width, height) kept in its metadata as Python ints (read before the
+    move: free for a camera on the host), so that rendering it reads nothing back."""
+    size = image_size(camera)
+    moved = camera.to(device)
+    moved.metadata = {**(moved.metadata or {}), HOST_IMAGE_SIZE: size}
+    return moved
 
 
 def camera_matrices(c2w: Tensor, fx: Tensor, fy: Tensor, cx: Tensor, cy: Tensor) -> Tuple[Tensor, Tensor]:
