@@ -162,6 +162,7 @@ def test_compiled_frustum_selection_matches_eager():
         assert 0 < int(eager.sum()) < count and torch.equal(fused, eager)
 
 
+@pytest.mark.slow  # torch.compile builds kernels
 def test_compiled_model_step_math_matches_eager():
     """The per-surfel channels, the planes' per-pixel depth, the camera matrices and the torch backend's
     compositing inputs: compiled as in a training step, the values and gradients of the eager functions."""

@@ -3,9 +3,10 @@ that run, eager and compiled, in the phase they belong to."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
-from atlasgs_ns.bench.step_counts import count_step, enable_compiled_kernel_events, phase, tally
+from atlasgs_ns.bench.step_counts import count_step, enable_compiled_kernel_events, phase
 
 
 def _one_item_one_mask() -> None:
@@ -129,6 +130,7 @@ def test_backward_work_is_charged_to_the_forward_phase_that_made_it():
     assert phases["backward: second"]["launches"] >= 1
 
 
+@pytest.mark.slow  # torch.compile builds kernels
 def test_compiled_code_runs_and_its_generated_kernels_are_counted():
     enable_compiled_kernel_events()
 
