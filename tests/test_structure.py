@@ -837,3 +837,54 @@ def test_structure_table_names_a_missing_file(tmp_path, capsys):
 
     assert structure_table.main([f"x={tmp_path / 'none.json'}"]) == 2
     assert "none.json: no such file" in capsys.readouterr().err
+
+
+def test_the_fit_sample_is_all_faces_of_a_small_mesh_and_a_weighted_sample_of_a_large_one():
+    """Up to FitConfig.sample_faces the fits see every face; beyond, that many distinct faces (seeded), whose
+    scaled areas add up to the mesh's area."""
+    from atlasgs_ns.structure_export.planes import faces_of, fit_sample
+    from atlasgs_ns.synth.dense_room import dense_room
+
+    mesh = dense_room(60_000).mesh
+    whole = fit_sample(mesh, replace(FitConfig(), sample_faces=mesh.num_faces))
+    assert whole.index is None and np.array_equal(whole.areas, faces_of(mesh).areas)
+    config = replace(FitConfig(), sample_faces=10_000)
+    sample = fit_sample(mesh, config)
+    assert len(sample.areas) == 10_000 and len(np.unique(sample.index)) == 10_000
+    assert np.all(np.diff(sample.index) > 0) and sample.index.max() < mesh.num_faces
+    assert sample.areas.sum() == pytest.approx(mesh.surface_area(), rel=0.02)
+    np.testing.assert_allclose(sample.centroids, mesh.vertices[mesh.faces[sample.index]].mean(1))
+    assert np.array_equal(fit_sample(mesh, config).index, sample.index)  # seeded
+    assert not np.array_equal(fit_sample(mesh, replace(config, seed=1)).index, sample.index)
+
+
+def _room_structure(faces: int, sample_faces: int = FitConfig.sample_faces) -> dict:
+    from atlasgs_ns.synth.dense_room import HEIGHT, dense_room
+
+    room = dense_room(faces)
+    planes = PlaneEstimate(room.up, 0.0, HEIGHT, source="test")
+    return build_structure(room.mesh, planes, room.centre[None], CLASSES, replace(FitConfig(), sample_faces=sample_faces))
+
+
+def test_the_structure_of_a_ten_million_face_room_is_that_of_its_million_face_mesh_fitted_whole():
+    """The same rotated L-shaped room tessellated into 10 M faces (fitted on the sample) and into 1 M faces fitted
+    on every face gives the same structure: the sample stands for the surface."""
+    coarse, fine = _room_structure(1_000_000, sample_faces=2_000_000), _room_structure(10_000_000)
+    assert fine["fit"]["faces"] > 9_500_000 and fine["fit"]["sampled_faces"] == FitConfig().sample_faces
+    assert coarse["fit"]["sampled_faces"] == coarse["fit"]["faces"]
+    assert [round(d["azimuth_deg"]) for d in fine["wall_directions"]] == \
+        [round(d["azimuth_deg"]) for d in coarse["wall_directions"]]
+    for a, b in zip(fine["wall_directions"], coarse["wall_directions"]):
+        assert abs(a["azimuth_deg"] - b["azimuth_deg"]) < 0.2
+    assert len(fine["wall_segments"]) == len(coarse["wall_segments"]) == 6
+    for seg in coarse["wall_segments"]:
+        parallel = [s for s in fine["wall_segments"] if np.dot(s["normal"], seg["normal"]) > 0.999]
+        match = min(parallel, key=lambda s: abs(s["offset"] - seg["offset"]))
+        assert abs(match["offset"] - seg["offset"]) < 0.005 and abs(match["length_m"] - seg["length_m"]) < 0.1
+    for plane in ("floor", "ceiling"):
+        assert fine["mesh_planes"][plane]["offset"] == pytest.approx(coarse["mesh_planes"][plane]["offset"], abs=0.003)
+        assert fine["mesh_planes"][plane]["inlier_area_m2"] == pytest.approx(
+            coarse["mesh_planes"][plane]["inlier_area_m2"], rel=0.05)
+    for name, area in coarse["class_area_m2"].items():
+        assert fine["class_area_m2"][name] == pytest.approx(area, rel=0.03)
+    assert fine["floor_outline_area_m2"] == pytest.approx(coarse["floor_outline_area_m2"], rel=0.03)

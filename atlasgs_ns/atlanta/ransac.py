@@ -60,11 +60,19 @@ def _ransac_numpy(points: np.ndarray, threshold: float, iterations: int, seed: i
         raise ValueError("fit_plane_ransac: all sampled point triples are collinear")
     normals = normals[good] / norms[good, None]
     offsets = -(normals * a[good]).sum(1)
+    # scored in float32 about the points' centre, in place: a few times faster than float64, and the
+    # centring keeps the distances exact to well below any inlier threshold
+    centre = points.mean(0)
+    centred = (points - centre).astype(np.float32).T
+    normals32 = normals.astype(np.float32)
+    offsets32 = (offsets + normals @ centre).astype(np.float32)
     chunk = max(1, _MAX_CHUNK_ELEMENTS // len(points))
-    counts = np.concatenate([
-        (np.abs(normals[i:i + chunk] @ points.T + offsets[i:i + chunk, None]) <= threshold).sum(1)
-        for i in range(0, len(normals), chunk)
-    ])
+    counts = np.empty(len(normals), dtype=np.int64)
+    for i in range(0, len(normals), chunk):
+        dist = normals32[i:i + chunk] @ centred
+        dist += offsets32[i:i + chunk, None]
+        np.abs(dist, out=dist)
+        counts[i:i + chunk] = (dist <= threshold).sum(1)
     best = int(np.argmax(counts))  # first maximum: deterministic for a given seed
     return normals[best], float(offsets[best])
 

@@ -1,12 +1,13 @@
 """Planes fitted to the class-labelled faces of a semantic mesh: wall segments, and the floor and ceiling.
 
-The faces are first pooled into cells (`pool_faces`): per cell and class the area-weighted centroid and the
+A mesh with more than FitConfig.sample_faces faces is first sampled (`fit_sample`: that many faces drawn at
+random, each standing for its area times the sampling ratio), so that the fits cost the same on any mesh of a
+surface however finely it was fused. The (sampled) faces are then pooled into cells (`pool_faces`): per cell and class the area-weighted centroid and the
 area, with the cell's normal estimated from the neighbouring cells (PCA over a KD-tree neighbourhood), so that a fit
 sees the surface at the scale of a few voxels rather than single TSDF triangles, whose normals scatter on a
 rough surface (the crumpled cut-corner wall of a 600-step small-scene run: about a third of its area within
 30 deg of the wall's normal). Cells stand for their centroids, weighted by area. Wall segments come
-from repeated robust plane fits (`atlanta.ransac.fit_plane_ransac`: open3d's `segment_plane` plus a
-least-squares refit) on the near-vertical wall faces; each plane's inliers are split into runs along the
+from repeated robust plane fits (`atlanta.ransac.fit_plane_ransac`: RANSAC plus a least-squares refit) on the near-vertical wall faces; each plane's inliers are split into runs along the
 wall where they leave a gap, so two collinear walls stay two segments. A plane is n.p + d = 0, |n| = 1.
 """
 
@@ -108,9 +109,14 @@ class FitConfig:
     square_support: float = 4.0
     """How much more support the direction a weak one is squared to needs (at 2, urban-small's building 4 squared
     its well-fitted 15.7 m^2 side to a 32.1 m^2 slab fitted 5.3 deg off)."""
+    sample_faces: int = 200_000
+    """The fits run on at most this many faces of the mesh, drawn uniformly at random (seeded) and each weighted
+    by its area times faces / sample_faces: an unbiased sample of the surface whose size, and so the fits' time
+    and memory, does not grow with the face count of a finely fused mesh. Meshes with fewer faces are used whole."""
     seed: int = 0
-    ransac_backend: Backend = "auto"
-    """atlanta.ransac's backend of the wall and plane fits ("auto": open3d where it imports, else numpy)."""
+    ransac_backend: Backend = "numpy"
+    """atlanta.ransac's backend of the wall and plane fits: numpy (the same fit on machines with and without
+    open3d, and faster than open3d's segment_plane on one thread), or "open3d" / "auto" (open3d where it imports)."""
 
     def for_voxel(self, voxel: float) -> "FitConfig":
         """These thresholds for a mesh fused at `voxel`: lengths scaled by voxel / REFERENCE_VOXEL, areas by
@@ -166,24 +172,41 @@ class Faces:
     centroids: np.ndarray
     cell: float = 0.0
     """0 for the mesh's own faces; else the size of the cells they were pooled into."""
+    index: Optional[np.ndarray] = None
+    """int [F] the mesh faces these are (a sample of the mesh, see `fit_sample`); None: all faces, in order."""
 
 
-def faces_of(mesh) -> Faces:
-    """Faces of a TriangleMesh (a Faces passes through)."""
+def faces_of(mesh, index: Optional[np.ndarray] = None, weight: float = 1.0) -> Faces:
+    """Faces of a TriangleMesh (a Faces passes through): all of them, or those of `index` [K] with their areas
+    times `weight`."""
     if isinstance(mesh, Faces):
         return mesh
-    tri = mesh.vertices[mesh.faces]
+    corners = mesh.faces if index is None else mesh.faces[index]
+    tri = mesh.vertices[corners]
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     norm = np.linalg.norm(cross, axis=1)
     normals = np.divide(cross, norm[:, None], out=np.zeros_like(cross), where=norm[:, None] > 0)
-    return Faces(face_probs(mesh).argmax(axis=1), normals, 0.5 * norm, tri.mean(axis=1))
+    return Faces(face_probs(mesh, corners).argmax(axis=1), normals, 0.5 * weight * norm, tri.mean(axis=1),
+                 index=index)
+
+
+def fit_sample(mesh, config: FitConfig = FitConfig()) -> Faces:
+    """Faces of a TriangleMesh for the fits: all of them up to config.sample_faces, else that many drawn without
+    replacement (seeded by config.seed; `index` says which, sorted), each area scaled by faces / sample so that
+    sums of area stay unbiased. A Faces passes through."""
+    if isinstance(mesh, Faces) or mesh.num_faces <= config.sample_faces:
+        return faces_of(mesh)
+    rng = np.random.default_rng(config.seed)
+    index = np.sort(rng.choice(mesh.num_faces, config.sample_faces, replace=False))
+    return faces_of(mesh, index, mesh.num_faces / config.sample_faces)
 
 
 def pool_faces(mesh, config: FitConfig = FitConfig()) -> Faces:
     """The faces (of a TriangleMesh or Faces) pooled into cells of config.cell per class and rough
     orientation: area-weighted centroid, summed area, and a PCA normal over the neighbouring cells of the same
-    class and orientation. Faces already pooled at that size pass through."""
-    faces = faces_of(mesh)
+    class and orientation (for class OTHER, which no fit uses, the faces' mean normal). A TriangleMesh is
+    sampled first (`fit_sample`); faces already pooled at that size pass through."""
+    faces = fit_sample(mesh, config)
     if faces.cell == config.cell:
         return faces
     keep = faces.areas > 0
@@ -206,6 +229,8 @@ def pool_faces(mesh, config: FitConfig = FitConfig()) -> Faces:
     mean_normals /= np.maximum(np.linalg.norm(mean_normals, axis=1, keepdims=True), 1e-12)
     normals = mean_normals.copy()
     for group in np.unique(cell_groups):
+        if group % classes == OTHER:
+            continue  # no fit uses the normals of cells of other things: they keep their faces' mean normal
         members = np.nonzero(cell_groups == group)[0]
         normals[members] = _pca_normals(centre[members], mean_normals[members], config)
     return Faces(cell_labels, normals, area, centre, config.cell)
@@ -225,10 +250,13 @@ def _pca_normals(points: Float[np.ndarray, "n 3"], fallback: Float[np.ndarray, "
         dist, idx = dist.reshape(len(dist), -1), idx.reshape(len(idx), -1)
         valid = np.isfinite(dist)
         count = valid.sum(1)
-        nb = points[np.where(valid, idx, 0)] * valid[..., None]
-        mean = nb.sum(1) / np.maximum(count, 1)[:, None]
-        centred = (nb - mean[:, None]) * valid[..., None]
-        cov = np.einsum("nki,nkj->nij", centred, centred)
+        # neighbours relative to the query point (small numbers: float32 is exact enough), 0 where missing;
+        # the scatter matrix from sums: sum d d^T - count mean mean^T
+        rel = (points[np.where(valid, idx, 0)] - points[rows][:, None]).astype(np.float32)
+        rel *= valid[..., None]
+        mean = rel.sum(1, dtype=np.float64) / np.maximum(count, 1)[:, None]
+        cov = np.einsum("nki,nkj->nij", rel, rel, dtype=np.float64) - count[:, None, None] * (
+            mean[:, :, None] * mean[:, None, :])
         axis = np.linalg.eigh(cov)[1][:, :, 0]
         axis *= np.where(np.sum(axis * out[rows], axis=1) < 0, -1.0, 1.0)[:, None]
         enough = count >= 3
@@ -236,11 +264,11 @@ def _pca_normals(points: Float[np.ndarray, "n 3"], fallback: Float[np.ndarray, "
     return out
 
 
-def face_probs(mesh: TriangleMesh) -> Float[np.ndarray, "f c"]:
-    """Mean of the three vertices' class probabilities per face."""
+def face_probs(mesh: TriangleMesh, corners: Optional[np.ndarray] = None) -> Float[np.ndarray, "f c"]:
+    """Mean of the three vertices' class probabilities per face (of `corners` [F, 3], default the mesh's faces)."""
     if mesh.vertex_probs is None:
         raise ValueError("the mesh has no class probabilities (export it with --semantic-mesh)")
-    p, f = mesh.vertex_probs, mesh.faces
+    p, f = mesh.vertex_probs, mesh.faces if corners is None else corners
     return (p[f[:, 0]] + p[f[:, 1]] + p[f[:, 2]]) / 3.0
 
 

@@ -19,7 +19,7 @@ from atlasgs_ns.atlanta.wall_directions import (axial_difference_deg, axial_mean
                                                horizontal_angles_deg, horizontal_basis)
 from atlasgs_ns.fusion.mesh import TriangleMesh
 from atlasgs_ns.structure_export.planes import (CEILING, FLOOR, FitConfig, FittedPlane, WallSegment,
-                                                faces_of, fit_class_plane, fit_wall_segments,
+                                                fit_class_plane, fit_sample, fit_wall_segments,
                                                 pool_faces)
 
 FORMAT = "atlasgs-structure"
@@ -234,7 +234,7 @@ def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: F
     frame = plan_frame(g, planes.floor_offset)
     centres = np.asarray(camera_centres, dtype=np.float64).reshape(-1, 3)
     inside = centres.mean(0) if len(centres) else None
-    faces = faces_of(mesh)
+    faces = fit_sample(mesh, config)  # all faces of a mesh up to config.sample_faces, else a weighted sample
     cells = pool_faces(faces, config)
     segments = fit_wall_segments(cells, g, inside, config)
     floor_fit = fit_class_plane(cells, FLOOR, g, config)
@@ -257,7 +257,8 @@ def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: F
                       "group": int(group), "direction_index": direction_of[k]})
     labels, areas = faces.labels, faces.areas
     floor_faces = labels == FLOOR
-    outline = floor_outline(to_plan(mesh.vertices[mesh.faces[floor_faces]].reshape(-1, 3), frame)) if floor_faces.any() \
+    corners = mesh.faces if faces.index is None else mesh.faces[faces.index]
+    outline = floor_outline(to_plan(mesh.vertices[corners[floor_faces]].reshape(-1, 3), frame)) if floor_faces.any() \
         else np.zeros((0, 2))
     return {
         "format": FORMAT,
@@ -279,7 +280,8 @@ def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: F
         "floor_outline_area_m2": _polygon_area(outline),
         "camera_path_plan": to_plan(centres, frame).tolist(),
         "class_area_m2": {name: float(areas[labels == c].sum()) for c, name in enumerate(class_names)},
-        "fit": {"distance_m": config.distance, "cell_m": config.cell, "max_wall_tilt_deg": config.max_wall_tilt_deg,
+        "fit": {"distance_m": config.distance, "cell_m": config.cell, "faces": mesh.num_faces,
+                "sampled_faces": len(faces.areas), "max_wall_tilt_deg": config.max_wall_tilt_deg,
                 "min_area_m2": config.min_area, "gap_m": config.gap, "consume_band": config.consume_band,
                 "merge_distance_m": config.merge_distance, "direction_band": config.direction_band,
                 "direction_trim": config.direction_trim, "direction_merge_deg": config.direction_merge_deg,
