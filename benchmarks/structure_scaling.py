@@ -54,6 +54,7 @@ def measure(faces: int, sample_faces: int, write: bool) -> dict:
 
     spec = importlib.util.spec_from_file_location("dense_room", REPO / "atlasgs_ns" / "synth" / "dense_room.py")
     generator = importlib.util.module_from_spec(spec)
+    sys.modules["dense_room"] = generator  # its dataclass looks its module up
     spec.loader.exec_module(generator)
     room = generator.dense_room(faces)
     open3d_available()  # the import is the exporter's, not the step's

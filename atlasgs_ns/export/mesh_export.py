@@ -14,6 +14,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from scipy.spatial import cKDTree
 
 from atlasgs_ns.data.contract import CLASS_NAMES
+from atlasgs_ns.export.compact import DecimationError, available_decimator, decimate
 from atlasgs_ns.export.run_config import RunConfigError, read_run_config
 from atlasgs_ns.export.scene_defaults import (CELLS_ACROSS, CROP_MARGIN_FRACTION, DEPTH_MARGIN, DEPTH_PERCENTILE,
                                               MIN_BOX_MARGIN, MIN_VOXEL_M, default_crop_margin, default_depth_trunc,
@@ -26,6 +27,9 @@ from atlasgs_ns.fusion.mesh_io import write_mesh
 from atlasgs_ns.fusion.tsdf_torch import robust_depth_box
 from atlasgs_ns.structure_export.planes import FitConfig
 from atlasgs_ns.structure_export.structure import StructureError
+
+
+COMPACT_MESH = "mesh_compact.ply"
 
 
 class ExportSettingsError(ValueError):
@@ -98,6 +102,10 @@ class ExportAtlasGSMesh:
     wall_fit_distance: Optional[float] = None
     """RANSAC inlier distance (scene units) of the wall, floor and ceiling plane fits of structure.json
     (default: 3 voxels, 3 cm indoors; the fits' cells, gaps and smallest wall area follow the voxel alike)."""
+    target_faces: Optional[int] = None
+    """Also write mesh_compact.ply beside mesh.ply: the mesh reduced to about this many faces by quadric edge
+    collapse (fast-simplification, else open3d), keeping colours, labels and class probabilities, for viewers
+    and engines that do not take millions of faces (e.g. 500000). mesh.ply stays at full resolution."""
     overwrite: bool = False
 
     def main(self) -> None:
@@ -105,7 +113,7 @@ class ExportAtlasGSMesh:
         from atlasgs_ns.engine.user_errors import exit_on_user_error
 
         with exit_on_user_error("ns-export atlasgs-mesh", (RunConfigError, SceneDataError, FileExistsError,
-                                                           StructureError, ExportSettingsError)):
+                                                           StructureError, ExportSettingsError, DecimationError)):
             self.export()
 
     def export(self) -> None:
@@ -116,9 +124,13 @@ class ExportAtlasGSMesh:
         from atlasgs_ns.structure_export import export_step
 
         check_positive(voxel_size=self.voxel_size, depth_trunc=self.depth_trunc, sdf_trunc=self.sdf_trunc,
-                       sky_radius=self.sky_radius, wall_fit_distance=self.wall_fit_distance)
-        mesh_path = self.output_dir / "mesh.ply"
+                       sky_radius=self.sky_radius, wall_fit_distance=self.wall_fit_distance,
+                       target_faces=self.target_faces)
+        mesh_path, compact_path = self.output_dir / "mesh.ply", self.output_dir / COMPACT_MESH
         outputs = [mesh_path] + ([self.output_dir / f for f in export_step.STRUCTURE_FILES] if self.semantic_mesh else [])
+        if self.target_faces is not None:
+            decimator = available_decimator()  # before the long part: a missing library is one clear line
+            outputs.append(compact_path)
         for path in outputs:
             if path.exists() and not self.overwrite:
                 raise FileExistsError(f"{path}: exists; pass --overwrite to replace it")
@@ -192,11 +204,20 @@ class ExportAtlasGSMesh:
                 {"config": str(self.load_config), "mesh": mesh_path.name}, CONSOLE.print)
             CONSOLE.print(f"Structure step: {time.perf_counter() - started:.0f} s")
         write_mesh(mesh_path, mesh, overwrite=self.overwrite, class_names=CLASS_NAMES if with_semantics else None)
+        compact = None
+        if self.target_faces is not None:
+            started = time.perf_counter()
+            small = decimate(mesh, self.target_faces, decimator)
+            write_mesh(compact_path, small, overwrite=self.overwrite, class_names=CLASS_NAMES if with_semantics else None)
+            compact = {"mesh": str(compact_path), "faces": small.num_faces, "vertices": small.num_vertices,
+                       "target_faces": self.target_faces, "decimator": decimator,
+                       "seconds": round(time.perf_counter() - started, 2)}
+            CONSOLE.print(f"Compact mesh: {small.num_faces} faces ({decimator}, {compact['seconds']:.0f} s) -> {compact_path}")
         info = {"mesh": str(mesh_path), "vertices": mesh.num_vertices, "faces": mesh.num_faces,
                 "semantic": with_semantics, "structure_files": structure_files, "snapped": bool(self.snap_to_planes),
                 "views": len(frames), "voxel_size": voxel_size, "depth_trunc": depth_trunc,
                 "settings_source": {k: v[1] for k, v in settings.items()}, "background_excluded": background,
-                "sky_excluded": sky, "scene_kind": kind,
+                "sky_excluded": sky, "scene_kind": kind, "compact": compact,
                 "depth_output": self.depth_output,
                 "crop_box": None if crop is None else [list(crop[0]), list(crop[1])],
                 "scene_box_margin": settings.get("scene_box_margin", (None,))[0],
