@@ -87,3 +87,35 @@ def test_the_exporter_refuses_a_non_positive_face_budget(tmp_path, capsys):
     assert exc.value.code != 0
     assert "--target-faces must be positive, got 0" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_planar_snapping_makes_fitted_regions_flat_and_leaves_the_rest():
+    """A noisy floor-labelled plane beside an equally rough 'other' box: planar_snapped puts the floor's vertices
+    within the tolerance exactly onto the fitted floor and leaves the box; decimated to the same budget, the
+    flattened floor then takes far fewer of the faces, and the box more."""
+    from atlasgs_ns.export.compact import planar_snapped
+    from atlasgs_ns.fusion.primitives import rectangle_mesh
+
+    rng = np.random.default_rng(0)
+    floor = rectangle_mesh([0, 0, 0], [2.0, 0, 0], [0, 2.0, 0], cell=0.01)
+    v = floor.vertices + np.c_[np.zeros((floor.num_vertices, 2)), rng.normal(0, 0.003, floor.num_vertices)]
+    box = box_mesh([2.5, 0, 0], [3.0, 0.5, 0.5], cell=0.01)
+    box = TriangleMesh(box.vertices + rng.normal(0, 0.003, box.vertices.shape), box.faces)
+    labels = np.r_[np.full(floor.num_vertices, 2), np.zeros(box.num_vertices, int)]
+    mesh = concatenate_meshes([TriangleMesh(v, floor.faces), box])
+    mesh = TriangleMesh(mesh.vertices, mesh.faces, None, np.eye(4)[labels])
+    structure = {"gravity": [0.0, 0.0, 1.0], "wall_segments": [],
+                 "mesh_planes": {"floor": {"normal": [0.0, 0.0, 1.0], "offset": 0.0}, "ceiling": None}}
+    flat = planar_snapped(mesh, structure, 0.02)
+    on_floor = labels == 2
+    assert np.all(flat.vertices[on_floor, 2] == 0.0)  # all within 2 cm (0.3 cm noise): exactly on the plane
+    np.testing.assert_array_equal(flat.vertices[~on_floor], mesh.vertices[~on_floor])
+    budget = 4_000
+    plain, planar = decimate(mesh, budget), decimate(flat, budget)
+
+    def floor_faces(m):
+        return int((m.vertices[m.faces][:, :, 0].max(1) < 2.2).sum())
+
+    assert floor_faces(planar) < 0.5 * floor_faces(plain)
+    assert planar.num_faces - floor_faces(planar) > plain.num_faces - floor_faces(plain)
+    assert np.abs(planar.vertices[planar.vertices[:, 0] < 2.2, 2]).max() < 1e-6

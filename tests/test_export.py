@@ -344,6 +344,30 @@ def test_sky_rule_reads_the_runs_sfm_and_prior_points(tiny_run, tmp_path):
     assert sky["depth_priors"] is True and sky["support_points"] > len(sfm)
 
 
+def test_target_faces_writes_a_compact_mesh_beside_the_full_one(tiny_run, tmp_path):
+    """--target-faces: mesh.ply stays the full mesh; mesh_compact.ply has at most that many faces, with colours and
+    class probabilities, and export.json records it (flattened onto the fitted planes where structure.json was
+    written); a second export refuses to overwrite it."""
+    from atlasgs_ns.export.mesh_export import ExportAtlasGSMesh
+    from atlasgs_ns.fusion.mesh_io import read_mesh
+
+    _, config_path, _ = tiny_run
+    out = tmp_path / "compact"
+    ExportAtlasGSMesh(load_config=config_path, output_dir=out, backend="open3d", voxel_size=0.03,
+                      target_faces=3000).main()
+    full, small = read_mesh(out / "mesh.ply"), read_mesh(out / "mesh_compact.ply")
+    info = json.loads((out / "export.json").read_text())
+    assert info["faces"] == full.num_faces > 3000 >= small.num_faces > 2000
+    assert small.vertex_colors is not None and small.vertex_probs.shape == (small.num_vertices, 4)
+    assert info["compact"]["faces"] == small.num_faces and info["compact"]["target_faces"] == 3000
+    assert info["compact"]["planes_flattened"] == (out / "structure.json").exists()
+    lo, hi = full.vertices.min(0), full.vertices.max(0)
+    assert np.all(small.vertices >= lo - 1e-3) and np.all(small.vertices <= hi + 1e-3)
+    with pytest.raises(SystemExit):
+        ExportAtlasGSMesh(load_config=config_path, output_dir=out, backend="open3d", voxel_size=0.03,
+                          target_faces=3000).main()
+
+
 def test_semantic_iou_of_a_trained_run(tiny_run, tmp_path):
     root, config_path, trainer = tiny_run
     from atlasgs_ns.eval.semantic_iou import EvalSemanticsArgs, evaluate_run, main

@@ -46,8 +46,12 @@ def _decimate_geometry(vertices: Float[np.ndarray, "v 3"], faces: Int[np.ndarray
     if decimator == "fast-simplification":
         import fast_simplification
 
-        points, tris = fast_simplification.simplify(vertices.astype(np.float32), faces.astype(np.int32),
-                                                    target_count=int(target_faces))
+        points, tris = vertices.astype(np.float32), faces.astype(np.int32)
+        for _ in range(3):  # a pass can stop short of the budget on a rough mesh; the next one goes on from there
+            if len(tris) <= 1.02 * target_faces:
+                break
+            points, tris = fast_simplification.simplify(points, tris, target_count=int(target_faces))
+            points, tris = np.asarray(points, dtype=np.float32), np.asarray(tris, dtype=np.int32)
         return np.asarray(points, dtype=np.float64), np.asarray(tris, dtype=np.int64)
     if decimator == "open3d":
         import open3d as o3d
@@ -75,3 +79,12 @@ def decimate(mesh: TriangleMesh, target_faces: int, decimator: Decimator = "auto
     colors = None if mesh.vertex_colors is None else mesh.vertex_colors[nearest]
     probs = None if mesh.vertex_probs is None else mesh.vertex_probs[nearest]
     return TriangleMesh(vertices, faces, colors, probs).compact()
+
+
+def planar_snapped(mesh: TriangleMesh, structure: dict, tolerance: float) -> TriangleMesh:
+    """`mesh` with its vertices within `tolerance` of a wall segment, the floor or the ceiling fitted in
+    `structure` (structure.json's content) projected onto that plane (`snap_to_planes`): those regions become
+    exactly planar, so quadric decimation folds them into few large triangles and spends the budget elsewhere."""
+    from atlasgs_ns.structure_export.snapping import planes_from_structure, snap_to_planes
+
+    return snap_to_planes(mesh, planes_from_structure(structure), tolerance)[0]

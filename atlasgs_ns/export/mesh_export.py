@@ -14,7 +14,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from scipy.spatial import cKDTree
 
 from atlasgs_ns.data.contract import CLASS_NAMES
-from atlasgs_ns.export.compact import DecimationError, available_decimator, decimate
+from atlasgs_ns.export.compact import DecimationError, available_decimator, decimate, planar_snapped
 from atlasgs_ns.export.run_config import RunConfigError, read_run_config
 from atlasgs_ns.export.scene_defaults import (CELLS_ACROSS, CROP_MARGIN_FRACTION, DEPTH_MARGIN, DEPTH_PERCENTILE,
                                               MIN_BOX_MARGIN, MIN_VOXEL_M, default_crop_margin, default_depth_trunc,
@@ -26,7 +26,7 @@ from atlasgs_ns.fusion.fuse import fuse_tsdf
 from atlasgs_ns.fusion.mesh_io import write_mesh
 from atlasgs_ns.fusion.tsdf_torch import robust_depth_box
 from atlasgs_ns.structure_export.planes import FitConfig
-from atlasgs_ns.structure_export.structure import StructureError
+from atlasgs_ns.structure_export.structure import StructureError, read_structure
 
 
 COMPACT_MESH = "mesh_compact.ply"
@@ -98,7 +98,7 @@ class ExportAtlasGSMesh:
     """Project the vertices within --snap-tolerance of a fitted wall, floor or ceiling plane onto it
     (needs the semantic mesh; the report is in structure.json, 'snapping')."""
     snap_tolerance: float = 0.02
-    """Largest distance (scene units) a vertex is moved by --snap-to-planes."""
+    """Largest distance (scene units) a vertex is moved by --snap-to-planes (and by --compact-planes)."""
     wall_fit_distance: Optional[float] = None
     """RANSAC inlier distance (scene units) of the wall, floor and ceiling plane fits of structure.json
     (default: 3 voxels, 3 cm indoors; the fits' cells, gaps and smallest wall area follow the voxel alike)."""
@@ -106,6 +106,10 @@ class ExportAtlasGSMesh:
     """Also write mesh_compact.ply beside mesh.ply: the mesh reduced to about this many faces by quadric edge
     collapse (fast-simplification, else open3d), keeping colours, labels and class probabilities, for viewers
     and engines that do not take millions of faces (e.g. 500000). mesh.ply stays at full resolution."""
+    compact_planes: bool = True
+    """mesh_compact.ply of a semantic export: before the decimation, project the vertices within --snap-tolerance
+    of a fitted wall, floor or ceiling plane (structure.json) onto it, so that those regions fold into few large
+    triangles and the face budget goes to the rest of the scene."""
     overwrite: bool = False
 
     def main(self) -> None:
@@ -207,10 +211,13 @@ class ExportAtlasGSMesh:
         compact = None
         if self.target_faces is not None:
             started = time.perf_counter()
-            small = decimate(mesh, self.target_faces, decimator)
+            planar = self.compact_planes and any(Path(f).name == "structure.json" for f in structure_files)
+            source = planar_snapped(mesh, read_structure(self.output_dir / "structure.json"), self.snap_tolerance) \
+                if planar else mesh
+            small = decimate(source, self.target_faces, decimator)
             write_mesh(compact_path, small, overwrite=self.overwrite, class_names=CLASS_NAMES if with_semantics else None)
             compact = {"mesh": str(compact_path), "faces": small.num_faces, "vertices": small.num_vertices,
-                       "target_faces": self.target_faces, "decimator": decimator,
+                       "target_faces": self.target_faces, "decimator": decimator, "planes_flattened": planar,
                        "seconds": round(time.perf_counter() - started, 2)}
             CONSOLE.print(f"Compact mesh: {small.num_faces} faces ({decimator}, {compact['seconds']:.0f} s) -> {compact_path}")
         info = {"mesh": str(mesh_path), "vertices": mesh.num_vertices, "faces": mesh.num_faces,
