@@ -347,7 +347,7 @@ def test_sky_rule_reads_the_runs_sfm_and_prior_points(tiny_run, tmp_path):
 def test_target_faces_writes_a_compact_mesh_beside_the_full_one(tiny_run, tmp_path):
     """--target-faces: mesh.ply stays the full mesh; mesh_compact.ply has at most that many faces, with colours and
     class probabilities, and export.json records it (flattened onto the fitted planes where structure.json was
-    written); a second export refuses to overwrite it."""
+    written) with the seconds of each phase; a second export refuses to overwrite it."""
     from atlasgs_ns.export.mesh_export import ExportAtlasGSMesh
     from atlasgs_ns.fusion.mesh_io import read_mesh
 
@@ -361,6 +361,9 @@ def test_target_faces_writes_a_compact_mesh_beside_the_full_one(tiny_run, tmp_pa
     assert small.vertex_colors is not None and small.vertex_probs.shape == (small.num_vertices, 4)
     assert info["compact"]["faces"] == small.num_faces and info["compact"]["target_faces"] == 3000
     assert info["compact"]["planes_flattened"] == (out / "structure.json").exists()
+    phases = ("load", "render", "settings", "fuse", "structure", "write", "compact")
+    assert set(info["seconds"]) == set(phases) | {"total"} and all(info["seconds"][k] >= 0 for k in phases)
+    assert info["seconds"]["total"] == pytest.approx(sum(info["seconds"][k] for k in phases), abs=0.05)
     lo, hi = full.vertices.min(0), full.vertices.max(0)
     assert np.all(small.vertices >= lo - 1e-3) and np.all(small.vertices <= hi + 1e-3)
     with pytest.raises(SystemExit):

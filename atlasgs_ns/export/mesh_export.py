@@ -141,10 +141,20 @@ class ExportAtlasGSMesh:
         if self.snap_to_planes and not self.semantic_mesh:
             raise StructureError("--snap-to-planes needs the semantic mesh's fitted planes; drop --semantic-mesh False")
         read_run_config(self.load_config)  # a clear error naming the file, before nerfstudio's YAML traceback
+        seconds: Dict[str, float] = {}  # wall seconds of each phase, for export.json
+        clock = [time.perf_counter()]
+
+        def lap(phase: str) -> float:
+            now = time.perf_counter()
+            seconds[phase] = round(now - clock[0], 2)
+            clock[0] = now
+            return seconds[phase]
+
         from atlasgs_ns.engine.splatfacto_offline import make_lpips_lazy
 
         make_lpips_lazy()  # splatfacto builds LPIPS (a download) on load; exporting never uses it
         _, pipeline, _, _ = eval_setup(self.load_config, test_mode="inference")
+        lap("load")
         planes = export_step.learned_planes(pipeline) if self.semantic_mesh else None
         if self.semantic_mesh and planes is None:
             if self.snap_to_planes:
@@ -166,6 +176,7 @@ class ExportAtlasGSMesh:
 
             frames = list(render_depth_frames(pipeline, self.depth_output, self.min_accumulation,
                                               self.downscale, progress=tick, semantics=with_semantics))
+        lap("render")
         background = sky = None
         kind = self._scene_kind(pipeline)
         if self.exclude_background or self.exclude_sky or (self.exclude_sky is None and kind == "urban"):
@@ -190,36 +201,33 @@ class ExportAtlasGSMesh:
                 CONSOLE.print(f"Scene box of the rendered depth (+{margin:.3g} per side, {source}): "
                               f"{[round(v, 3) for v in crop[0]]} .. {[round(v, 3) for v in crop[1]]}")
         CONSOLE.print(f"Fusing {len(frames)} views (voxel {voxel_size:.4g}, backend {self.backend})")
-        started = time.perf_counter()
+        lap("settings")
         mesh = fuse_tsdf(frames, voxel_size=voxel_size, sdf_trunc=self.sdf_trunc, depth_trunc=depth_trunc,
                          backend=self.backend, crop_box=crop, min_cluster_triangles=self.min_cluster_triangles,
                          progress=True, max_blocks=self.max_blocks)
         if mesh.is_empty():
             raise RuntimeError("TSDF fusion produced an empty mesh: check --depth-trunc, --voxel-size and the run")
-        CONSOLE.print(f"Fused mesh: {mesh.num_faces} faces, {mesh.num_vertices} vertices "
-                      f"({time.perf_counter() - started:.0f} s)")
+        CONSOLE.print(f"Fused mesh: {mesh.num_faces} faces, {mesh.num_vertices} vertices ({lap('fuse'):.0f} s)")
         structure_files = []
         if with_semantics:
             CONSOLE.print("Fitting the floor, ceiling and wall planes to the mesh (structure.json, floor plan)")
-            started = time.perf_counter()
             mesh, structure_files = export_step.structure_step(
                 mesh, frames, planes, self.output_dir, self.overwrite,
                 self.snap_tolerance if self.snap_to_planes else None, self._fit_config(voxel_size),
                 {"config": str(self.load_config), "mesh": mesh_path.name}, CONSOLE.print)
-            CONSOLE.print(f"Structure step: {time.perf_counter() - started:.0f} s")
+            CONSOLE.print(f"Structure step: {lap('structure'):.0f} s")
         write_mesh(mesh_path, mesh, overwrite=self.overwrite, class_names=CLASS_NAMES if with_semantics else None)
+        lap("write")
         compact = None
         if self.target_faces is not None:
-            started = time.perf_counter()
             planar = self.compact_planes and any(Path(f).name == "structure.json" for f in structure_files)
             source = planar_snapped(mesh, read_structure(self.output_dir / "structure.json"), self.snap_tolerance) \
                 if planar else mesh
             small = decimate(source, self.target_faces, decimator)
             write_mesh(compact_path, small, overwrite=self.overwrite, class_names=CLASS_NAMES if with_semantics else None)
             compact = {"mesh": str(compact_path), "faces": small.num_faces, "vertices": small.num_vertices,
-                       "target_faces": self.target_faces, "decimator": decimator, "planes_flattened": planar,
-                       "seconds": round(time.perf_counter() - started, 2)}
-            CONSOLE.print(f"Compact mesh: {small.num_faces} faces ({decimator}, {compact['seconds']:.0f} s) -> {compact_path}")
+                       "target_faces": self.target_faces, "decimator": decimator, "planes_flattened": planar}
+            CONSOLE.print(f"Compact mesh: {small.num_faces} faces ({decimator}, {lap('compact'):.0f} s) -> {compact_path}")
         info = {"mesh": str(mesh_path), "vertices": mesh.num_vertices, "faces": mesh.num_faces,
                 "semantic": with_semantics, "structure_files": structure_files, "snapped": bool(self.snap_to_planes),
                 "views": len(frames), "voxel_size": voxel_size, "depth_trunc": depth_trunc,
@@ -228,9 +236,11 @@ class ExportAtlasGSMesh:
                 "depth_output": self.depth_output,
                 "crop_box": None if crop is None else [list(crop[0]), list(crop[1])],
                 "scene_box_margin": settings.get("scene_box_margin", (None,))[0],
-                "config": str(self.load_config), "frame": "original COLMAP (sparse/0) world frame"}
+                "config": str(self.load_config), "frame": "original COLMAP (sparse/0) world frame",
+                "seconds": dict(seconds, total=round(sum(seconds.values()), 2))}
         replace_atomically(self.output_dir / "export.json", json.dumps(info, indent=2).encode("utf-8"))
         CONSOLE.print(f"[bold green]Wrote {mesh_path} ({mesh.num_faces} faces)")
+        CONSOLE.print("Seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in info["seconds"].items()))
 
     def _fit_config(self, voxel_size: float) -> FitConfig:
         fit = FitConfig().for_voxel(voxel_size)

@@ -256,10 +256,10 @@ def build_structure(mesh: TriangleMesh, planes: PlaneEstimate, camera_centres: F
                       "inlier_area_m2": seg.inlier_area, "rms_m": seg.rms, "num_cells": seg.num_cells,
                       "group": int(group), "direction_index": direction_of[k]})
     labels, areas = faces.labels, faces.areas
-    floor_faces = labels == FLOOR
-    corners = mesh.faces if faces.index is None else mesh.faces[faces.index]
-    outline = floor_outline(to_plan(mesh.vertices[corners[floor_faces]].reshape(-1, 3), frame)) if floor_faces.any() \
-        else np.zeros((0, 2))
+    # the outline from every floor vertex (one vectorised pass, the only one over the whole mesh): a sample of a
+    # large floor would leave gaps wider than the outline's closing
+    floor_vertices = mesh.vertex_labels == FLOOR
+    outline = floor_outline(to_plan(mesh.vertices[floor_vertices], frame)) if floor_vertices.any() else np.zeros((0, 2))
     return {
         "format": FORMAT,
         "version": VERSION,
