@@ -9,8 +9,7 @@ import torch
 import pytest
 
 from atlasgs_ns.data.colmap_model import read_colmap_model
-from atlasgs_ns.data.prior_seeds import (cloud_references, depth_prior_seed_points, robust_affine_fit, sfm_references,
-                                        thin_to_cells)
+from atlasgs_ns.data.prior_seeds import cloud_references, depth_prior_seed_points, sfm_references, thin_to_cells
 from scene_factory import CABINET_MAX, CABINET_MIN, ROOM_MAX, ROOM_MIN
 
 
@@ -30,17 +29,6 @@ def _seed(scene: Path, kind: str, stride: int = 4, **kwargs):
     priors = [scene / "depth_priors" / f"{Path(v.name).stem}{ext}" for v in views]
     images = [scene / "images" / f"{Path(v.name).stem}.png" for v in views]
     return depth_prior_seed_points(model, views, priors, images, kind, stride, **kwargs)
-
-
-def test_robust_fit_ignores_outliers():
-    rng = np.random.default_rng(0)
-    x = rng.uniform(1, 5, 200)
-    y = 0.7 * x + 0.3
-    y[:30] += rng.uniform(2, 4, 30)  # 15 % gross outliers (wrong matches)
-    a, b, keep = robust_affine_fit(x, y)
-    assert abs(a - 0.7) < 1e-6 and abs(b - 0.3) < 1e-6
-    assert not keep[:30].any() and keep[30:].all()
-    assert robust_affine_fit(x[:5], y[:5]) is None  # too few samples
 
 
 @pytest.mark.parametrize("kind", ["depth", "disparity"])

@@ -3,10 +3,10 @@
 SfM leaves textureless walls and ceilings almost empty (the synthetic scenes have ~0.3 points/m^2 there,
 as real captures do), and an anchor grid built only from SfM points then has nothing to grow from on
 them. Each image's affine-invariant prior is aligned to the metric z-depth of the SfM points that image
-observes (least squares with median-absolute-deviation outlier rejection; a line fit on two axes of
-different units, so cv2.fitLine's orthogonal distance does not apply), images without enough SfM points are
-aligned to the seeds of the others, and a sparse grid of pixels is back-projected. Everything happens in the
-original (metric, OpenCV-camera) frame of the COLMAP model.
+observes (prior_alignment.fit_conditioned: robust, and a shift only where the points' depth spread determines
+it), images without enough SfM points are aligned to the seeds of the others, all alignments are then refined
+together (prior_alignment.refine_jointly: overlapping views agree on one surface), and a sparse grid of pixels
+is back-projected. Everything happens in the original (metric, OpenCV-camera) frame of the COLMAP model.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import numpy as np
 
 from atlasgs_ns.data import contract
 from atlasgs_ns.data.colmap_model import ColmapModel, ColmapView
+from atlasgs_ns.data.prior_alignment import JointView, fit_conditioned, refine_jointly, sample_bilinear
 from atlasgs_ns.data.resize import resize_image
 
 
@@ -43,56 +44,29 @@ def usable(alignment: Optional[PriorAlignment], max_relative_error: float) -> bo
     return alignment is not None and alignment.relative_error <= max_relative_error
 
 
-def robust_affine_fit(source: np.ndarray, target: np.ndarray, iterations: int = 4,
-                      min_points: int = 8) -> Optional[Tuple[float, float, np.ndarray]]:
-    """target ~ a * source + b by least squares, dropping residuals over 3 median absolute deviations
-    (at least 1 % of the target) each round. None with fewer than `min_points` samples left."""
-    keep = np.isfinite(source) & np.isfinite(target)
-    a = b = 0.0
-    for _ in range(iterations):
-        if keep.sum() < min_points:
-            return None
-        design = np.stack([source[keep], np.ones(int(keep.sum()))], axis=1)
-        (a, b), *_ = np.linalg.lstsq(design, target[keep], rcond=None)
-        residual = np.abs(a * source + b - target)
-        mad = np.median(residual[keep])
-        keep = keep & (residual <= max(3.0 * 1.4826 * mad, 0.01 * float(np.median(np.abs(target[keep])))))
-    if keep.sum() < min_points:
-        return None
-    return float(a), float(b), keep
-
-
-def sample_bilinear(image: np.ndarray, valid: np.ndarray, xy: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """Bilinear samples [M] of `image` at COLMAP pixel coordinates `xy` [M,2] (pixel centres at +0.5),
-    and whether all four neighbours were valid and inside the image."""
-    h, w = image.shape
-    x, y = xy[:, 0] - 0.5, xy[:, 1] - 0.5
-    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-    inside = (x0 >= 0) & (y0 >= 0) & (x0 + 1 < w) & (y0 + 1 < h)
-    x0, y0 = np.clip(x0, 0, w - 2), np.clip(y0, 0, h - 2)
-    fx, fy = x - x0, y - y0
-    corners = [(y0, x0, (1 - fx) * (1 - fy)), (y0, x0 + 1, fx * (1 - fy)),
-               (y0 + 1, x0, (1 - fx) * fy), (y0 + 1, x0 + 1, fx * fy)]
-    values = sum(weight * image[r, c].astype(np.float64) for r, c, weight in corners)
-    ok = inside & np.logical_and.reduce([valid[r, c] for r, c, _ in corners])
-    return values, ok
+def prior_range(prior: np.ndarray, valid: np.ndarray) -> Tuple[float, float]:
+    """The 2nd and 98th percentiles of a view's valid prior values: the range its alignment must hold over."""
+    values = prior[valid & np.isfinite(prior)]
+    if len(values) == 0:
+        return 0.0, 0.0
+    low, high = np.percentile(values, [2.0, 98.0])
+    return float(low), float(high)
 
 
 def align_prior(prior: np.ndarray, valid: np.ndarray, xy: np.ndarray, z: np.ndarray, prior_kind: str,
                 reference: str, min_points: int = 8) -> Optional[PriorAlignment]:
     """Scale and shift mapping the prior to metric z-depth (inverse depth for disparity priors), fitted to
-    reference depths `z` [M] seen at COLMAP pixel coordinates `xy` [M,2]. None when too few references fall
-    on valid prior pixels or the fit is not increasing."""
+    reference depths `z` [M] seen at COLMAP pixel coordinates `xy` [M,2] by prior_alignment.fit_conditioned (a
+    shift only where the references' depth spread determines it). None when too few references fall on valid
+    prior pixels or the fit is not increasing."""
     values, on_valid = sample_bilinear(prior, valid, xy)
     usable = (z > 0) & on_valid
     source, z_ref = values[usable], z[usable]
     target = z_ref if prior_kind == "depth" else 1.0 / z_ref
-    fit = robust_affine_fit(source, target, min_points=min_points)
+    fit = fit_conditioned(source, target, prior_range(prior, valid), min_points=min_points)
     if fit is None:
         return None
-    a, b, keep = fit
-    if a <= 0:  # a prior that decreases with depth (or with disparity) is not an affine prior of it
-        return None
+    a, b, keep = fit.scale, fit.shift, fit.keep
     aligned = a * source[keep] + b
     z_fit = aligned if prior_kind == "depth" else 1.0 / np.maximum(aligned, 1e-9)
     relative_error = float(np.median(np.abs(z_fit - z_ref[keep]) / z_ref[keep]))
@@ -164,25 +138,25 @@ def depth_prior_seed_points(model: ColmapModel, views: Sequence[ColmapView], pri
 
     Views are first aligned to their own SfM points. Views without enough of them (often the ones that
     look at bare walls) are then aligned to the seeds of the views aligned so far, projected into them,
-    for up to `max_passes` rounds. A view contributes only when its fit is within `max_relative_error`
-    (median, relative), so a prior that is not affine in depth adds nothing rather than a wrong surface.
-    `image_files` None: the seeds get no colours (wanted for their alignments only).
+    for up to `max_passes` rounds. These alignments are the start of prior_alignment.refine_jointly, which fits
+    all of them at once to the SfM points and to each other's overlap. A view contributes only when its fit is
+    within `max_relative_error` (median, relative), so a prior that is not affine in depth adds nothing rather
+    than a wrong surface. `image_files` None: the seeds get no colours (wanted for their alignments only).
     """
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
     row_of_id = {int(pid): i for i, pid in enumerate(model.point_ids)}
     priors = [contract.read_depth_prior(path, (v.height, v.width)) for v, path in zip(views, prior_files)]
-    alignments: List[Optional[PriorAlignment]] = []
-    for view, (prior, valid) in zip(views, priors):
-        xy, z = sfm_references(view, model.points_xyz, row_of_id)
-        alignments.append(align_prior(prior, valid, xy, z, prior_kind, "sfm", min_points))
+    references = [sfm_references(view, model.points_xyz, row_of_id) for view in views]
+    alignments: List[Optional[PriorAlignment]] = [
+        align_prior(prior, valid, xy, z, prior_kind, "sfm", min_points)
+        for (prior, valid), (xy, z) in zip(priors, references)]
 
     seeds: dict = {}
     for round_index in range(max_passes + 1):
         for i, view in enumerate(views):
             if i not in seeds and usable(alignments[i], max_relative_error):
-                image = None if image_files is None else image_files[i]
-                seeds[i] = view_seeds(priors[i], alignments[i], view, image, prior_kind, stride)
+                seeds[i] = view_seeds(priors[i], alignments[i], view, None, prior_kind, stride)
         pending = [i for i in range(len(views)) if not usable(alignments[i], max_relative_error)]
         if not pending or not seeds or round_index == max_passes:
             break
@@ -194,11 +168,32 @@ def depth_prior_seed_points(model: ColmapModel, views: Sequence[ColmapView], pri
             newly += int(usable(alignments[i], max_relative_error))
         if newly == 0:
             break
-    if not seeds:
+    alignments = refine_alignments(views, priors, references, alignments, prior_kind, max_relative_error, min_points)
+    chosen = [i for i in range(len(views)) if usable(alignments[i], max_relative_error)]
+    if not chosen:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.uint8), alignments
-    ordered = [seeds[i] for i in sorted(seeds)]
+    ordered = [view_seeds(priors[i], alignments[i], views[i], None if image_files is None else image_files[i],
+                          prior_kind, stride) for i in chosen]
     return (np.concatenate([xyz for xyz, _ in ordered]), np.concatenate([rgb for _, rgb in ordered]).astype(np.uint8),
             alignments)
+
+
+def refine_alignments(views: Sequence[ColmapView], priors: Sequence[Tuple[np.ndarray, np.ndarray]],
+                      references: Sequence[Tuple[np.ndarray, np.ndarray]], alignments: List[Optional[PriorAlignment]],
+                      prior_kind: str, max_relative_error: float, min_points: int) -> List[Optional[PriorAlignment]]:
+    """The usable alignments refined together (prior_alignment.refine_jointly), each view keeping its reference
+    label; the others unchanged."""
+    chosen = [i for i, a in enumerate(alignments) if usable(a, max_relative_error)]
+    if len(chosen) < 2:
+        return alignments
+    joint = refine_jointly([JointView(views[i].world_to_camera, views[i].K, priors[i][0], priors[i][1],
+                                      references[i][0], references[i][1], (alignments[i].scale, alignments[i].shift))
+                            for i in chosen], prior_kind, min_points=min_points)
+    refined = list(alignments)
+    for i, result in zip(chosen, joint):
+        refined[i] = PriorAlignment(result.scale, result.shift, result.references, result.relative_error,
+                                    alignments[i].reference)
+    return refined
 
 
 def view_seeds(prior_and_valid: Tuple[np.ndarray, np.ndarray], alignment: PriorAlignment, view: ColmapView,
