@@ -171,6 +171,53 @@ def estimate_planes(
     return est
 
 
+def fill_missing_planes(est: PlaneEstimate, xyz, labels, camera_centres=None, *, has_ceiling: bool = True,
+                        scale: float = 1.0, config: Optional[PlaneInitConfig] = None,
+                        source: str = "depth priors") -> PlaneEstimate:
+    """`est` with the parts it lacks estimated from other labelled points xyz [P, 3] / labels [P] (same frame):
+    all of it when it has no gravity, else the floor or ceiling height along its gravity, by the same consensus
+    and checks as `estimate_planes`. Why: SfM leaves bare ceilings without points, and a plane that is missing at
+    the start has no term to flatten its surfels, so the semantic Gaussians rarely agree on it later either."""
+    cfg = config or PlaneInitConfig()
+    missing_ceiling = has_ceiling and est.ceiling_offset is None
+    if est.gravity is not None and est.floor_offset is not None and not missing_ceiling:
+        return est
+    other = estimate_planes(xyz, labels, camera_centres, has_ceiling=has_ceiling, scale=scale, config=cfg,
+                            source=source) if est.gravity is None else None
+    merged = replace(est, warnings=list(est.warnings), counts=dict(est.counts))
+    if other is not None:
+        merged.gravity, merged.floor_offset = other.gravity, other.floor_offset
+        merged.ceiling_offset = other.ceiling_offset if has_ceiling else None
+        merged.warnings += other.warnings
+        merged.counts.update({f"{source}_{k}": v for k, v in other.counts.items()})
+        return merged
+    xyz = np.asarray(_as_numpy(xyz), dtype=np.float64).reshape(-1, 3)
+    labels = np.asarray(_as_numpy(labels)).reshape(-1)
+    heights = xyz @ merged.gravity
+    threshold = cfg.ransac_threshold_m * scale
+    for name, cls, minimum in (("floor", FLOOR, cfg.min_floor_points), ("ceiling", CEILING, cfg.min_ceiling_points)):
+        if name == "floor" and merged.floor_offset is not None or name == "ceiling" and not missing_ceiling:
+            continue
+        h = heights[(labels == cls) & np.isfinite(heights)]
+        merged.counts[f"{source}_{name}_points"] = int(len(h))
+        if len(h) < minimum:
+            continue
+        height, count = consensus_height(h, threshold)
+        merged.counts[f"{source}_{name}_inliers"] = count
+        if count < max(3, cfg.min_inlier_fraction * len(h)):
+            _warn(merged, f"{source}: only {count} of {len(h)} {name} points agree on one height; {name} rejected")
+        elif name == "floor":
+            merged.floor_offset = -height
+            merged.warnings.append(f"floor height from the {source} ({count} of {len(h)} points)")
+        elif merged.floor_offset is not None and height <= -merged.floor_offset:
+            _warn(merged, f"{source}: the ceiling ({height:.3f}) is not above the floor ({-merged.floor_offset:.3f}) "
+                  f"along gravity; ceiling rejected")
+        else:
+            merged.ceiling_offset = height
+            merged.warnings.append(f"ceiling height from the {source} ({count} of {len(h)} points)")
+    return merged
+
+
 # ------------------------------------------------------------------------------- SfM semantic lifting
 LabelMaps = Union[Sequence[np.ndarray], Callable[[int], Optional[np.ndarray]]]
 

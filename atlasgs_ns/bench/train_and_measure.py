@@ -27,6 +27,12 @@ def _count_primitives(model) -> Dict[str, int]:
     return {}
 
 
+def _plane_status(model) -> Dict[str, Dict]:
+    """{"planes": which plane indicators the run ended with, "missing" naming any the scene kind has} for atlasgs."""
+    structure = getattr(model, "structure", None)
+    return {"planes": structure.status()} if structure is not None and hasattr(structure, "status") else {}
+
+
 @torch.no_grad()
 def evaluate_views(pipeline, split: str = "test", max_views: int = 0, render_dir: Path | None = None) -> Dict[str, float]:
     """Mean PSNR/SSIM over the split's views on a black background, plus coverage (fraction of pixels with
@@ -130,6 +136,7 @@ def main(argv: List[str] | None = None) -> Dict:
         "device": torch.cuda.get_device_name() if cuda else "cpu",
         "output_dir": str(config.get_base_dir()),
         **_count_primitives(trainer.pipeline.model),
+        **_plane_status(trainer.pipeline.model),
         **evaluate_views(trainer.pipeline, "test", render_dir=args.render_dir),
     }
     if args.fps_frames > 0:

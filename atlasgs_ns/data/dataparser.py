@@ -25,7 +25,8 @@ from atlasgs_ns.data import contract
 from atlasgs_ns.data.colmap_model import ColmapModel, read_colmap_model
 from atlasgs_ns.data.resize import resize_labels
 from atlasgs_ns.data.scene_metadata import (
-    SCENE_METADATA_KEY, PriorDepthAlignment, PriorFiles, PriorSeeds, SceneMetadata, SfMPoints, TrackObservations)
+    SCENE_METADATA_KEY, PriorDepthAlignment, PriorFiles, PriorPlanePoints, PriorSeeds, SceneMetadata, SfMPoints,
+    TrackObservations)
 from atlasgs_ns.data.tracks import vote_point_labels_from_views
 
 MAP_FOLDERS = {"semantics": contract.SEMANTICS_DIR, "depth": contract.DEPTH_DIR, "normals": contract.NORMALS_DIR}
@@ -147,9 +148,10 @@ class AtlasGSDataParser(DataParser):
         priors = self._find_map_files(scene, stems)
         aabb_half = self.config.scene_scale
         observations = _observations(model, views, indices, factor)
-        seeds = alignment = None
+        seeds = alignment = plane_points = None
         if split == "train" and priors.depth is not None:
-            alignment, seeds = self._align_depth_priors(model, chosen, priors, images_on_disk, stems, meta, transform, scale)
+            alignment, seeds, plane_points = self._align_depth_priors(model, chosen, priors, images_on_disk, stems, meta,
+                                                                      transform, scale)
         elif split == "train" and self.config.depth_seed_stride > 0:
             raise contract.SceneDataError(
                 f"{Path(self.config.data) / contract.DEPTH_DIR}: depth_seed_stride > 0 needs the depth priors"
@@ -171,7 +173,7 @@ class AtlasGSDataParser(DataParser):
             scene_kind=meta.declared_kind, units=meta.units,
             depth_prior_kind=meta.depth_prior, downscale_factor=factor, dataparser_scale=scale,
             dataparser_transform=transform, camera_centres=poses[indices, :3, 3].clone(), image_stems=stems,
-            points=points, priors=priors, prior_seeds=seeds, prior_alignment=alignment,
+            points=points, priors=priors, prior_seeds=seeds, prior_alignment=alignment, prior_plane_points=plane_points,
         )
         return DataparserOutputs(
             image_filenames=[images_on_disk[s] for s in stems],
@@ -184,10 +186,12 @@ class AtlasGSDataParser(DataParser):
         )
 
     def _align_depth_priors(self, model: ColmapModel, views, priors: PriorFiles, images_on_disk, stems, meta,
-                            transform: torch.Tensor, scale: float) -> Tuple[PriorDepthAlignment, Optional[PriorSeeds]]:
-        """Each training image's prior aligned to the SfM depths (the depth loss's metric targets) and, with
-        depth_seed_stride > 0, the anchor seeds back-projected from the aligned priors."""
-        from atlasgs_ns.data.prior_seeds import depth_prior_seed_points, thin_to_cells, usable
+                            transform: torch.Tensor, scale: float
+                            ) -> Tuple[PriorDepthAlignment, Optional[PriorSeeds], Optional[PriorPlanePoints]]:
+        """Each training image's prior aligned to the SfM depths (the depth loss's metric targets), with
+        depth_seed_stride > 0 the anchor seeds back-projected from the aligned priors, and with semantics the
+        aligned priors' floor and ceiling pixels (PriorPlanePoints)."""
+        from atlasgs_ns.data.prior_seeds import depth_prior_seed_points, labelled_prior_points, thin_to_cells, usable
 
         stride = self.config.depth_seed_stride
         seeding = stride > 0
@@ -204,12 +208,20 @@ class AtlasGSDataParser(DataParser):
         errors = [a.relative_error for a, good in zip(alignments, ok) if good]
         CONSOLE.print(f"depth priors aligned to SfM: {sum(ok)}/{len(views)} images "
                       f"(median error {100 * float(np.median(errors)) if errors else float('nan'):.1f} %)")
+        plane_points = None
+        if priors.semantics is not None:
+            plane_xyz, plane_labels = labelled_prior_points(
+                views, priors.depth, priors.semantics, alignments, meta.depth_prior, ALIGNMENT_REFERENCE_STRIDE,
+                self.config.depth_seed_max_error, classes=(2, 3))
+            plane_points = PriorPlanePoints(
+                xyz=original_to_normalised(torch.from_numpy(plane_xyz).float(), transform, scale),
+                labels=torch.from_numpy(plane_labels))
         if not seeding:
-            return alignment, None
+            return alignment, None, plane_points
         xyz, rgb = thin_to_cells(xyz, rgb, self.config.depth_seed_cell_m)
         CONSOLE.print(f"depth-prior seeds: {len(xyz)} points")
         xyz_normalised = original_to_normalised(torch.from_numpy(xyz).float(), transform, scale)
-        return alignment, PriorSeeds(xyz=xyz_normalised, rgb=torch.from_numpy(rgb))
+        return alignment, PriorSeeds(xyz=xyz_normalised, rgb=torch.from_numpy(rgb)), plane_points
 
     def _find_map_files(self, scene: Path, stems: List[str]) -> PriorFiles:
         skipped = skip_folders(self.config)

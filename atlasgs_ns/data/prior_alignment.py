@@ -28,13 +28,16 @@ MIN_RELATIVE_NOISE = 0.005
 MAX_PREDICTED_ERROR = 0.01
 """A fitted shift is kept only when the fit's standard error stays under this fraction of the depth over the
 view's prior range (2nd-98th percentile); otherwise the references cannot tell the shift from the scale."""
+F_SHIFT = 10.0
+"""A shift the references cannot pin down over the view's range is still kept when it lowers their residual sum
+by more than this many residual variances (an F statistic of 10: far beyond chance, a shift the data show)."""
 ROBUST_SCALE = 0.02
 """Cauchy scale of the joint fit's relative depth residuals: a monocular prior's smooth error is a few per cent."""
 OVERLAP_WEIGHT = 20.0
 """A view's cross-view term weighs as much as this many SfM points (shared by its overlapping views): more than the
 handful of a sparse view, so its shift follows the wide-range overlap; fewer than the hundreds of a well-observed
 view, whose metric scale stays its own points'."""
-SAMPLES_PER_VIEW = 1024
+SAMPLES_PER_VIEW = 512
 """About this many pixels of each view (a regular grid) enter the joint fit, whatever the image size."""
 MAX_PARTNERS = 6
 """Overlapping views per view in the joint fit (the most overlapping first)."""
@@ -77,35 +80,55 @@ def _weighted_affine(source: np.ndarray, target: np.ndarray) -> Tuple[float, flo
     return float(a), float(b), inverse
 
 
+def _scale_only(s: np.ndarray, t: np.ndarray, iterations: int) -> Tuple[float, np.ndarray]:
+    """Median depth ratio and its inliers (relative residual within 3 robust deviations, at least 1 %)."""
+    a = float(np.median(t / s))
+    keep = np.ones(len(t), dtype=bool)
+    for _ in range(iterations):
+        residual = (a * s - t) / t
+        sigma = max(1.4826 * float(np.median(np.abs(residual[keep]))), MIN_RELATIVE_NOISE)
+        keep = np.abs(residual) <= max(3.0 * sigma, 0.01)
+        if not keep.any():
+            break
+        a = float(np.median(t[keep] / s[keep]))
+    return a, keep
+
+
 def fit_conditioned(source: Float[np.ndarray, "m"], target: Float[np.ndarray, "m"],
                     source_range: Tuple[float, float], min_points: int = 8,
                     iterations: int = 4) -> Optional[ConditionedFit]:
-    """target ~ a * source + b (relative residuals), starting from the median ratio, dropping references over 3
-    robust deviations (at least 1 %) each round, and falling back to a = median ratio, b = 0 when the shift's
-    standard error over `source_range` (the view's prior values, low and high) exceeds MAX_PREDICTED_ERROR of
-    the depth. None with fewer than `min_points` positive references left or a non-increasing fit."""
+    """target ~ a * source + b (relative residuals) on the inliers of the median depth ratio. The shift is kept when
+    the references determine it: the fit's standard error over `source_range` (the view's prior values, low and
+    high) stays under MAX_PREDICTED_ERROR of the depth, or the shift lowers the residuals significantly (F > F_SHIFT:
+    a real shift, seen by references spread in depth). Otherwise a = the median ratio, b = 0. None with fewer than
+    `min_points` positive references (or inliers) or a non-increasing fit."""
     ok = np.isfinite(source) & np.isfinite(target) & (source > 0) & (target > 0)
     if ok.sum() < min_points:
         return None
     s, t = source[ok].astype(np.float64), target[ok].astype(np.float64)
-    a, b, fitted = float(np.median(t / s)), 0.0, False
-    keep = np.ones(len(t), dtype=bool)
+    ratio, keep = _scale_only(s, t, iterations)
+    if keep.sum() < min_points:
+        return None
+    a, b, fitted = ratio, 0.0, False
     for _ in range(iterations):
-        residual = (a * s + b - t) / t
-        sigma = max(1.4826 * float(np.median(np.abs(residual[keep]))), MIN_RELATIVE_NOISE)
-        keep = np.abs(residual) <= max(3.0 * sigma, 0.01)
-        if keep.sum() < min_points:
-            return None
         a2, b2, inverse = _weighted_affine(s[keep], t[keep])
-        scatter = max(float(np.sqrt(np.mean(((a2 * s[keep] + b2 - t[keep]) / t[keep]) ** 2))), MIN_RELATIVE_NOISE)
+        rss_affine = float(np.sum(((a2 * s[keep] + b2 - t[keep]) / t[keep]) ** 2))
+        ratio_keep = float(np.median(t[keep] / s[keep]))
+        rss_scale = float(np.sum(((ratio_keep * s[keep] - t[keep]) / t[keep]) ** 2))
+        dof = max(int(keep.sum()) - 2, 1)
+        scatter = max(np.sqrt(rss_affine / dof), MIN_RELATIVE_NOISE)
         ends = np.array([[source_range[0], 1.0], [source_range[1], 1.0]])
         predicted = ends @ np.array([a2, b2])
         spread = scatter * np.sqrt(np.einsum("ki,ij,kj->k", ends, inverse, ends))
-        fitted = bool(a2 > 0 and np.all(predicted > 0) and np.all(spread <= MAX_PREDICTED_ERROR * predicted))
-        if fitted:
-            a, b = a2, b2
-        else:
-            a, b = float(np.median(t[keep] / s[keep])), 0.0
+        significant = (rss_scale - rss_affine) > F_SHIFT * scatter ** 2
+        fitted = bool(a2 > 0 and np.all(predicted > 0) and (np.all(spread <= MAX_PREDICTED_ERROR * predicted) or significant))
+        a, b = (a2, b2) if fitted else (ratio_keep, 0.0)
+        residual = (a * s + b - t) / t
+        sigma = max(1.4826 * float(np.median(np.abs(residual[keep]))), MIN_RELATIVE_NOISE)
+        new_keep = np.abs(residual) <= max(3.0 * sigma, 0.01)
+        if new_keep.sum() < min_points or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
     if a <= 0:
         return None
     full_keep = np.zeros(len(source), dtype=bool)
@@ -270,7 +293,7 @@ class _Problem:
 
 
 def refine_jointly(views: Sequence[JointView], prior_kind: str, min_points: int = 8,
-                   iterations: int = 50) -> List[JointResult]:
+                   iterations: int = 100) -> List[JointResult]:
     """Scales and shifts of all `views` at once (see the module docstring), from their `init` values: L-BFGS on the
     Cauchy loss of the SfM residuals plus the OVERLAP_WEIGHT-weighted cross-view residuals (relative depth)."""
     if not views:

@@ -214,6 +214,27 @@ def view_seeds(prior_and_valid: Tuple[np.ndarray, np.ndarray], alignment: PriorA
     return xyz, rgb[pixels[:, 0], pixels[:, 1]]
 
 
+def labelled_prior_points(views: Sequence[ColmapView], prior_files: Sequence[Path], semantics_files: Sequence[Path],
+                          alignments: Sequence[Optional[PriorAlignment]], prior_kind: str, stride: int,
+                          max_relative_error: float, classes: Sequence[int]) -> Tuple[np.ndarray, np.ndarray]:
+    """(xyz [N,3] in the COLMAP frame, labels [N] int64): every `stride`-th pixel of each usable aligned view whose
+    pseudo-label is one of `classes`, back-projected from the aligned prior."""
+    xyz_parts, label_parts = [], []
+    for view, prior_file, semantics_file, alignment in zip(views, prior_files, semantics_files, alignments):
+        if not usable(alignment, max_relative_error):
+            continue
+        prior, valid = contract.read_depth_prior(prior_file, (view.height, view.width))
+        labels, _ = contract.read_semantics(semantics_file, (view.height, view.width))
+        depth = alignment.depth(prior, prior_kind)
+        keep = valid & np.isfinite(depth) & (depth > 0) & np.isin(labels, list(classes))
+        xyz, pixels = backproject(depth, keep, view, stride)
+        xyz_parts.append(xyz)
+        label_parts.append(labels[pixels[:, 0], pixels[:, 1]].astype(np.int64))
+    if not xyz_parts:
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
+    return np.concatenate(xyz_parts), np.concatenate(label_parts)
+
+
 def thin_to_cells(xyz: np.ndarray, rgb: np.ndarray, cell: float) -> Tuple[np.ndarray, np.ndarray]:
     """One point per occupied cube of side `cell`: the mean position and colour of the points in it.
     (Small scene: the same median distance to the true surface as keeping the first point, 5.3 cm, and a

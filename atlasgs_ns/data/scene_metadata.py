@@ -80,6 +80,18 @@ class PriorSeeds:
 
 
 @dataclass(frozen=True)
+class PriorPlanePoints:
+    """Floor and ceiling pixels of the training images' aligned depth priors, back-projected and labelled by the
+    pseudo-labels (training split with depth priors and semantics only): the planes' evidence where SfM has no
+    points on them (bare ceilings)."""
+
+    xyz: Float[Tensor, "S 3"]
+    """Normalised frame."""
+    labels: Int64[Tensor, "S"]
+    """2 floor, 3 ceiling (the contract's classes)."""
+
+
+@dataclass(frozen=True)
 class PriorDepthAlignment:
     """Per training image, the scale and shift that map its affine-invariant depth prior to the metric depth
     of the SfM points it observes (or, for views with too few, of the other views' aligned priors), converted
@@ -112,6 +124,7 @@ class SceneMetadata:
     prior_seeds: Optional[PriorSeeds] = None
     prior_alignment: Optional[PriorDepthAlignment] = None
     """Training split with depth priors only."""
+    prior_plane_points: Optional[PriorPlanePoints] = None
 
 
 def scene_metadata(metadata: Optional[Mapping]) -> SceneMetadata:

@@ -139,6 +139,11 @@ class AtlasGSTrainer(Trainer):
             super().train()
         finally:
             self.config.max_num_iterations = total
+        structure = getattr(self.pipeline.model, "structure", None)
+        if structure is not None and hasattr(structure, "status"):
+            from atlasgs_ns.model.structure import warn_missing_planes
+
+            warn_missing_planes(structure.status())
 
     def setup(self, test_mode: Literal["test", "val", "inference"] = "val") -> None:
         super().setup(test_mode=test_mode)

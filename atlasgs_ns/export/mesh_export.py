@@ -28,6 +28,19 @@ from atlasgs_ns.structure_export.planes import FitConfig
 from atlasgs_ns.structure_export.structure import StructureError
 
 
+def learned_plane_status(pipeline) -> dict:
+    """model/structure.py's planes_status of an atlasgs run (warned about loudly when a plane is missing); {} for a
+    model without plane indicators (splatfacto)."""
+    structure = getattr(pipeline.model, "structure", None)
+    if structure is None or not hasattr(structure, "status"):
+        return {}
+    from atlasgs_ns.model.structure import warn_missing_planes
+
+    status = structure.status()
+    warn_missing_planes(status)
+    return status
+
+
 class ExportSettingsError(ValueError):
     """A bad export option, or rendered views that leave nothing to fuse."""
 
@@ -130,6 +143,7 @@ class ExportAtlasGSMesh:
         make_lpips_lazy()  # splatfacto builds LPIPS (a download) on load; exporting never uses it
         _, pipeline, _, _ = eval_setup(self.load_config, test_mode="inference")
         planes = export_step.learned_planes(pipeline) if self.semantic_mesh else None
+        plane_status = learned_plane_status(pipeline)
         if self.semantic_mesh and planes is None:
             if self.snap_to_planes:
                 raise StructureError(f"{self.load_config}: this run's model ({type(pipeline.model).__name__}) has no "
@@ -189,14 +203,15 @@ class ExportAtlasGSMesh:
             mesh, structure_files = export_step.structure_step(
                 mesh, frames, planes, self.output_dir, self.overwrite,
                 self.snap_tolerance if self.snap_to_planes else None, self._fit_config(voxel_size),
-                {"config": str(self.load_config), "mesh": mesh_path.name}, CONSOLE.print)
+                {"config": str(self.load_config), "mesh": mesh_path.name, "plane_indicators": plane_status},
+                CONSOLE.print)
             CONSOLE.print(f"Structure step: {time.perf_counter() - started:.0f} s")
         write_mesh(mesh_path, mesh, overwrite=self.overwrite, class_names=CLASS_NAMES if with_semantics else None)
         info = {"mesh": str(mesh_path), "vertices": mesh.num_vertices, "faces": mesh.num_faces,
                 "semantic": with_semantics, "structure_files": structure_files, "snapped": bool(self.snap_to_planes),
                 "views": len(frames), "voxel_size": voxel_size, "depth_trunc": depth_trunc,
                 "settings_source": {k: v[1] for k, v in settings.items()}, "background_excluded": background,
-                "sky_excluded": sky, "scene_kind": kind,
+                "sky_excluded": sky, "scene_kind": kind, "plane_indicators": plane_status,
                 "depth_output": self.depth_output,
                 "crop_box": None if crop is None else [list(crop[0]), list(crop[1])],
                 "scene_box_margin": settings.get("scene_box_margin", (None,))[0],

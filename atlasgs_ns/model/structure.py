@@ -14,7 +14,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from torch import Tensor
 
 from atlasgs_ns.atlanta.frames import planes_to_original
-from atlasgs_ns.atlanta.init import PlaneInitConfig, init_from_sfm, maybe_reinitialise
+from atlasgs_ns.atlanta.init import PlaneInitConfig, fill_missing_planes, init_from_sfm, maybe_reinitialise
 from atlasgs_ns.atlanta.losses import footprint_weights, plane_offset_loss_2d, structure_loss_2d, structure_loss_3d
 from atlasgs_ns.atlanta.planes import PlaneIndicators
 from atlasgs_ns.render.compiled import maybe_compiled
@@ -55,7 +55,9 @@ def surfel_normals_world(quats: Float[Tensor, "N 4"]) -> Float[Tensor, "N 3"]:
 
 
 def build_plane_indicators(scene: SceneMetadata, scene_kind: str, config: StructureConfig) -> PlaneIndicators:
-    """Plane indicators initialised from the semantically lifted SfM points (labels voted by the dataparser)."""
+    """Plane indicators initialised from the semantically lifted SfM points (labels voted by the dataparser); the
+    planes they leave undetermined (a ceiling without SfM points) from the aligned depth priors' floor and ceiling
+    pixels (atlanta.init.fill_missing_planes), where the dataparser provides them."""
     planes = PlaneIndicators(has_ceiling=scene_kind == "indoor")
     if not config.enabled:
         return planes
@@ -65,9 +67,45 @@ def build_plane_indicators(scene: SceneMetadata, scene_kind: str, config: Struct
         return planes
     result = init_from_sfm(planes, scene.points.xyz, scene.points.labels.numpy(), scene.camera_centres,
                            scale=scene.dataparser_scale, transform=scene.dataparser_transform, config=config.init)
+    extra = scene.prior_plane_points
+    if extra is not None and len(extra.labels) > 0:
+        filled = fill_missing_planes(result["estimate"], extra.xyz, extra.labels, scene.camera_centres,
+                                     has_ceiling=planes.has_ceiling, scale=scene.dataparser_scale, config=config.init)
+        before = result["estimate"]
+        if (filled.valid_gravity, filled.valid_floor, filled.valid_ceiling) != (
+                before.valid_gravity, before.valid_floor, before.valid_ceiling):
+            planes.load_estimate(filled)
+            result["original"] = planes_to_original(filled, scene.dataparser_transform, scene.dataparser_scale)
+            CONSOLE.print("Plane indicators: " + "; ".join(w for w in filled.warnings if "depth priors" in w))
     if result["original"] is not None:
         CONSOLE.print(f"Plane indicators from SfM points (original frame, metres): {result['original'].as_dict()}")
     return planes
+
+
+class MissingPlaneWarning(UserWarning):
+    """A trained indoor run ends without a plane the scene kind has (its structure terms never acted)."""
+
+
+def planes_status(planes: PlaneIndicators, enabled: bool = True) -> Dict:
+    """Which plane indicators a run ended with: {"gravity", "floor", "ceiling" (None where the scene kind has none):
+    bool, "missing": the names of the planes the scene kind has but the run lacks}. Structure terms off: {}."""
+    if not enabled:
+        return {}
+    status = {"gravity": planes.gravity_ok, "floor": planes.floor_ok,
+              "ceiling": planes.ceiling_ok if planes.has_ceiling else None}
+    status["missing"] = [name for name, ok in status.items() if ok is False]
+    return status
+
+
+def warn_missing_planes(status: Dict, say=CONSOLE.print) -> None:
+    """A loud warning (console and MissingPlaneWarning) when `status` (planes_status) lacks a plane."""
+    if not status or not status["missing"]:
+        return
+    message = (f"This run formed no {' / '.join(status['missing'])} plane although its scene kind has one: the "
+               f"structure terms of that plane never acted and its surfaces were not regularised (check the "
+               f"semantics and the plane re-check messages above)")
+    say(f"[bold red]WARNING: {message}")
+    warnings.warn(message, MissingPlaneWarning, stacklevel=2)
 
 
 class StructureTerms:
@@ -80,6 +118,10 @@ class StructureTerms:
         self.transform = scene.dataparser_transform
         self.camera_centres = scene.camera_centres.float()
         self.last_report: Dict = {}
+
+    def status(self) -> Dict:
+        """planes_status of the current indicators."""
+        return planes_status(self.planes, self.config.enabled)
 
     def active_3d(self, step: int) -> bool:
         return self.config.enabled and step >= self.config.start_3d
