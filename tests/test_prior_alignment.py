@@ -47,6 +47,18 @@ def test_a_wide_depth_range_keeps_the_fitted_shift():
     assert fit_conditioned(prior[:5], measured[:5], (1.0, 9.0)) is None  # too few references
 
 
+def test_a_real_shift_the_references_show_is_kept_even_when_noisy():
+    """A prior with a large true shift (z = 0.5 p + 1.0) seen by 40 references over 2-3.5 m with a 2 % scatter (a
+    monocular prior's smooth error): the shift's standard error over 1-5 m exceeds MAX_PREDICTED_ERROR, but the
+    shift lowers the residuals far beyond chance, so it is kept (scale only would be off by a fifth at 1 m)."""
+    rng = np.random.default_rng(3)
+    z = rng.uniform(2.0, 3.5, 40)
+    prior = (z - 1.0) / 0.5
+    measured = z * (1.0 + rng.normal(0.0, 0.02, 40))
+    fit = fit_conditioned(prior, measured, ((1.0 - 1.0) / 0.5 + 0.2, (5.0 - 1.0) / 0.5))
+    assert fit.shift_fitted and abs(fit.scale - 0.5) < 0.05 and abs(fit.shift - 1.0) < 0.15
+
+
 def _views(n: int = 4, kind: str = "depth", seed: int = 0):
     """Views of the tiny test room with priors p = s z + t (or s / z + t) and their true alignments (1/s, -t/s)."""
     rng = np.random.default_rng(seed)
