@@ -9,7 +9,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import torch
 
 from atlasgs_ns.atlanta.init import PlaneInitConfig, PlaneInitWarning, estimate_planes, fill_missing_planes
 from atlasgs_ns.atlanta.planes import PlaneIndicators

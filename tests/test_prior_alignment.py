@@ -93,7 +93,6 @@ def test_a_view_without_sfm_points_is_aligned_through_its_overlap(kind):
         joint.append(JointView(v["w2c"], v["K"], v["prior"], np.ones(HW, bool), xy, z, init))
     results = refine_jointly(joint, kind)
     for v, r in zip(views, results):
-        a, b = v["truth"]
         aligned = r.scale * v["prior"] + r.shift
         depth = aligned if kind == "depth" else 1.0 / aligned
         assert np.median(np.abs(depth - v["depth"])) < 0.01  # metres
@@ -121,6 +120,5 @@ def test_a_view_with_few_narrow_and_wrong_points_follows_its_overlap():
             init = v["truth"]
         joint.append(JointView(v["w2c"], v["K"], v["prior"], np.ones(HW, bool), xy, z, init))
     r = refine_jointly(joint, "depth")[2]
-    a, b = views[2]["truth"]
-    assert abs(r.scale / a - 1.0) < 0.02
+    assert abs(r.scale / views[2]["truth"][0] - 1.0) < 0.02
     assert np.median(np.abs(r.scale * views[2]["prior"] + r.shift - views[2]["depth"])) < 0.02
