@@ -203,7 +203,6 @@ pipeline: !!python/object:atlasgs_ns.engine.trainer.AtlasGSPipelineConfig
     growth: !!python/object:atlasgs_ns.model.anchor_growth.GrowthConfig
       grad_threshold: 0.0002
       interval: 100
-      level_scaling: true
       level_size_factor: 4
       levels: 3
       max_anchors: 2000000
@@ -255,7 +254,6 @@ pipeline: !!python/object:atlasgs_ns.engine.trainer.AtlasGSPipelineConfig
       start_2d: 20000
       start_3d: 7000
       use_2d: true
-      wall_direction_weight: 0.0
       weight: 0.1
     voxel_size_m: 0.01
 project_name: nerfstudio-project
