@@ -164,8 +164,9 @@ def preset_model_and_dataparser(method_name: str) -> Tuple[AtlasGSModelConfig, A
 
 def apply_variant(config: Any) -> None:
     """Applies variant `config.variant` (atlasgs_ns/presets/variants.json) over the model and dataparser
-    configs of `config` (an AtlasGSTrainerConfig: method_name, variant, pipeline). A field the command line changed from the preset to a value other than the variant's is an
-    error naming both, so neither silently wins."""
+    configs of `config` (an AtlasGSTrainerConfig: method_name, variant, pipeline). A field the command line
+    changed from the preset to a value other than the variant's is an error naming both, so neither silently
+    wins."""
     variants = load_variants()
     if config.variant not in variants:
         raise PresetError(f"--variant {config.variant!r}: unknown; atlasgs_ns/presets/variants.json has "
