@@ -34,6 +34,7 @@ class Surface:
     origin: np.ndarray  # [3]
     u_axis: np.ndarray  # [3] unit
     v_axis: np.ndarray  # [3] unit
+    part: int = -1  # object this surface belongs to (a box's sides and top share one); -1: its own object
 
 
 @dataclass
@@ -57,6 +58,11 @@ class SceneGeometry:
     obstacle_heights: list[float] = field(default_factory=list)
     building_count: int = 0  # urban: obstacles[:building_count] are the buildings, the rest street objects
     extent: float = 0.0  # half size of the ground (urban) or room radius (indoor)
+
+    def face_objects(self) -> np.ndarray:
+        """[F] int64 object id per face: the surface's part, or a distinct id for a surface that is its own object."""
+        ids = np.array([s.part if s.part >= 0 else 1_000_000 + k for k, s in enumerate(self.surfaces)], np.int64)
+        return ids[self.face_surface]
 
 
 class _MeshBuilder:
@@ -127,6 +133,106 @@ def tessellate_convex_polygon(polygon: np.ndarray, max_edge: float) -> tuple[np.
     return points, tris
 
 
+def is_convex(polygon: np.ndarray) -> bool:
+    """Whether a CCW polygon [N, 2] turns left (or goes straight) at every corner."""
+    e1 = np.roll(polygon, -1, 0) - polygon
+    e2 = np.roll(polygon, -2, 0) - np.roll(polygon, -1, 0)
+    return bool(np.all(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] >= -1e-12))
+
+
+def polygon_contains(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """[N] bool: points [N, 2] strictly inside the simple polygon [M, 2] (even-odd rule; any orientation)."""
+    x, y = points[:, 0:1], points[:, 1:2]
+    a, b = polygon[None], np.roll(polygon, -1, 0)[None]
+    crosses = (a[..., 1] > y) != (b[..., 1] > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_cross = a[..., 0] + (y - a[..., 1]) * (b[..., 0] - a[..., 0]) / (b[..., 1] - a[..., 1])
+    return (np.sum(crosses & (x < x_cross), axis=1) % 2) == 1
+
+
+def segment_distance(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """[N] Euclidean distance from points [N, 2] to the closed outline of the polygon [M, 2]."""
+    a, b = polygon[None], np.roll(polygon, -1, 0)[None]
+    ab = b - a
+    t = np.clip(np.sum((points[:, None] - a) * ab, -1) / np.sum(ab * ab, -1), 0.0, 1.0)
+    return np.linalg.norm(points[:, None] - (a + t[..., None] * ab), axis=-1).min(1)
+
+
+def inside_distance(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Signed distance [N] from points [N, 2] to the boundary of a simple CCW polygon, > 0 inside: the
+    half-plane form of `signed_distance_inside` for convex outlines, the distance to the nearest edge with
+    the even-odd inside test for the others (the half-plane form is wrong at a reflex corner)."""
+    if is_convex(polygon):
+        return signed_distance_inside(points, polygon)
+    distance = segment_distance(points, polygon)
+    return np.where(polygon_contains(points, polygon), distance, -distance)
+
+
+def triangulate_simple_polygon(polygon: np.ndarray) -> np.ndarray:
+    """Ear-clipping triangulation [N - 2, 3] (CCW, indices into the CCW simple polygon [N, 2]); corners on a
+    straight line are clipped without a triangle."""
+    index = list(range(len(polygon)))
+    triangles = []
+
+    def cross(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    scale = float(np.ptp(polygon, axis=0).max()) ** 2
+    while len(index) > 3:
+        for k in range(len(index)):
+            i0, i1, i2 = index[k - 1], index[k], index[(k + 1) % len(index)]
+            p0, p1, p2 = polygon[i0], polygon[i1], polygon[i2]
+            turn = cross(p0, p1, p2)
+            if abs(turn) <= 1e-12 * scale:  # a straight corner: drop it
+                index.pop(k)
+                break
+            if turn < 0:
+                continue
+            others = [polygon[j] for j in index if j not in (i0, i1, i2)]
+            if any(cross(p0, p1, q) >= 0 and cross(p1, p2, q) >= 0 and cross(p2, p0, q) >= 0 for q in others):
+                continue
+            triangles.append((i0, i1, i2))
+            index.pop(k)
+            break
+        else:
+            raise ValueError("polygon is not simple (no ear left to clip)")
+    if len(index) == 3 and abs(cross(*polygon[index])) > 1e-12 * scale:
+        triangles.append(tuple(index))
+    return np.array(triangles, dtype=np.int64).reshape(-1, 3)
+
+
+def subdivide_triangle(a: np.ndarray, b: np.ndarray, c: np.ndarray, max_edge: float) -> tuple[np.ndarray, np.ndarray]:
+    """Split the CCW triangle a, b, c [2] into k^2 similar ones with edges <= max_edge. Returns points [V, 2]
+    and CCW triangles [k^2, 3]."""
+    longest = max(np.linalg.norm(b - a), np.linalg.norm(c - b), np.linalg.norm(a - c))
+    k = max(1, int(np.ceil(longest / max_edge)))
+    ij = [(i, j) for i in range(k + 1) for j in range(k + 1 - i)]
+    row = {key: n for n, key in enumerate(ij)}
+    points = np.array([a + (i / k) * (b - a) + (j / k) * (c - a) for i, j in ij])
+    tris = []
+    for i, j in ij:
+        if i + j < k:
+            tris.append((row[i, j], row[i + 1, j], row[i, j + 1]))
+        if i + j < k - 1:
+            tris.append((row[i + 1, j], row[i + 1, j + 1], row[i, j + 1]))
+    return points, np.array(tris, dtype=np.int64)
+
+
+def tessellate_polygon(polygon: np.ndarray, max_edge: float) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate a simple CCW polygon [N, 2] with edges <= ~max_edge: `tessellate_convex_polygon` for a convex
+    one, else ear clipping with each ear split uniformly (Delaunay of a non-convex point set fills the notches).
+    Returns points [V, 2] and CCW triangles [F, 3]."""
+    if is_convex(polygon):
+        return tessellate_convex_polygon(polygon, max_edge)
+    points, tris, offset = [], [], 0
+    for ear in triangulate_simple_polygon(polygon):
+        p, t = subdivide_triangle(*polygon[ear], max_edge)
+        points.append(p)
+        tris.append(t + offset)
+        offset += len(p)
+    return np.concatenate(points), np.concatenate(tris)
+
+
 def signed_distance_inside(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     """Distance [N] from points [N, 2] to the boundary of a convex CCW polygon; > 0 inside."""
     dist = np.full(len(points), np.inf)
@@ -157,14 +263,17 @@ def _add_prism(
     seed: int,
     max_edge: float,
     top_color: np.ndarray | None = None,
+    part: int = -1,
 ) -> None:
-    """Extrude a convex CCW footprint [N, 2] from z0 to z1: outward side faces and a top (no bottom)."""
+    """Extrude a convex CCW footprint [N, 2] from z0 to z1: outward side faces and a top (no bottom), all
+    surfaces of object `part`."""
     for i in range(len(footprint)):
         a, b = footprint[i], footprint[(i + 1) % len(footprint)]
         a3, b3 = np.array([a[0], a[1], z0]), np.array([b[0], b[1], z0])
         up = np.array([0.0, 0.0, z1 - z0])
         verts, tris = tessellate_rectangle(a3, b3 - a3, up, max_edge)  # normal (b-a) x z: outward for CCW
-        builder.add(verts, tris, Surface(side_label, side_texture, color, seed * 101 + i, a3, _unit(b3 - a3), _unit(up)))
+        builder.add(verts, tris, Surface(side_label, side_texture, color, seed * 101 + i, a3, _unit(b3 - a3), _unit(up),
+                                         part))
     pts, tris = tessellate_convex_polygon(footprint, max_edge)
     verts = np.concatenate([pts, np.full((len(pts), 1), z1)], 1)
     origin = np.array([0.0, 0.0, z1])
@@ -172,7 +281,7 @@ def _add_prism(
         verts,
         tris,
         Surface(top_label, top_texture, color if top_color is None else top_color, seed * 101 + 99, origin,
-                np.array([1.0, 0, 0]), np.array([0, 1.0, 0])),
+                np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), part),
     )
 
 
@@ -207,6 +316,73 @@ def room_polygon(rng: np.random.Generator) -> np.ndarray:
     return _rotate2d(np.array(outline), rng.uniform(0, np.pi))
 
 
+def _centred(outline: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The outline [N, 2] moved so its vertex mean is at the origin and turned by a random yaw."""
+    return _rotate2d(outline - outline.mean(0), rng.uniform(0, np.pi))
+
+
+def l_room_polygon(rng: np.random.Generator) -> np.ndarray:
+    """An L-shaped room [6, 2] (CCW): a rectangle without one corner rectangle."""
+    width, depth = rng.uniform(6.0, 7.5), rng.uniform(5.0, 6.5)
+    notch_w, notch_d = width * rng.uniform(0.35, 0.5), depth * rng.uniform(0.35, 0.5)
+    outline = np.array([[0, 0], [width, 0], [width, depth - notch_d], [width - notch_w, depth - notch_d],
+                        [width - notch_w, depth], [0, depth]])
+    return _centred(outline, rng)
+
+
+def u_room_polygon(rng: np.random.Generator) -> np.ndarray:
+    """A U-shaped room [8, 2] (CCW): a rectangle with a notch cut into the middle of one long side."""
+    width, depth = rng.uniform(7.0, 8.5), rng.uniform(5.5, 6.5)
+    notch_w, notch_d = width * rng.uniform(0.28, 0.36), depth * rng.uniform(0.4, 0.5)
+    x1 = (width - notch_w) / 2 + rng.uniform(-0.3, 0.3)
+    x2 = x1 + notch_w
+    outline = np.array([[0, 0], [width, 0], [width, depth], [x2, depth], [x2, depth - notch_d],
+                        [x1, depth - notch_d], [x1, depth], [0, depth]])
+    return _centred(outline, rng)
+
+
+DOOR_WIDTH, WALL_THICKNESS = 0.9, 0.15
+
+
+def two_rooms_polygon(rng: np.random.Generator) -> np.ndarray:
+    """Two rectangular rooms side by side [12, 2] (CCW), joined by a doorway through the wall between them
+    (DOOR_WIDTH wide, WALL_THICKNESS deep, open up to the ceiling)."""
+    wa, da = rng.uniform(4.0, 5.0), rng.uniform(4.0, 5.0)
+    wb, db = rng.uniform(3.6, 4.6), rng.uniform(3.8, 4.8)
+    yb = rng.uniform(-0.8, 0.8)
+    low, high = max(0.0, yb) + 0.4, min(da, yb + db) - 0.4 - DOOR_WIDTH
+    y0 = rng.uniform(low, high)
+    xb = wa + WALL_THICKNESS
+    outline = np.array([[0, 0], [wa, 0], [wa, y0], [xb, y0], [xb, yb], [xb + wb, yb], [xb + wb, yb + db],
+                        [xb, yb + db], [xb, y0 + DOOR_WIDTH], [wa, y0 + DOOR_WIDTH], [wa, da], [0, da]])
+    return _centred(outline, rng)
+
+
+def corridor_polygon(rng: np.random.Generator) -> np.ndarray:
+    """A corridor with one right-angled bend [6, 2] (CCW): 2.0-2.4 m wide, legs of 7.5-9.5 and 5-6.5 m."""
+    width, leg1, leg2 = rng.uniform(2.0, 2.4), rng.uniform(7.5, 9.5), rng.uniform(5.0, 6.5)
+    outline = np.array([[0, 0], [leg1, 0], [leg1, leg2], [leg1 - width, leg2], [leg1 - width, width], [0, width]])
+    return _centred(outline, rng)
+
+
+def skewed_l_polygon(rng: np.random.Generator) -> np.ndarray:
+    """An L room sheared by 15-25 degrees: two wall directions that are not at right angles."""
+    outline = l_room_polygon(rng)
+    shear = np.tan(np.radians(rng.uniform(15.0, 25.0)))
+    return outline @ np.array([[1.0, 0.0], [shear, 1.0]])
+
+
+ROOM_SHAPES = {
+    "convex": room_polygon,
+    "l": l_room_polygon,
+    "u": u_room_polygon,
+    "two-rooms": two_rooms_polygon,
+    "corridor": corridor_polygon,
+    "skewed-l": skewed_l_polygon,
+}
+"""Room outline generators by name (`make_room(shape=...)`); all but convex are non-convex."""
+
+
 def _box_footprint(center: np.ndarray, size: np.ndarray, yaw: float) -> np.ndarray:
     half = size / 2
     local = np.array([[-half[0], -half[1]], [half[0], -half[1]], [half[0], half[1]], [-half[0], half[1]]])
@@ -225,10 +401,13 @@ def _footprints_overlap(a: np.ndarray, b: np.ndarray, margin: float) -> bool:
     return True
 
 
-def make_room(rng: np.random.Generator, num_objects: int = 3, max_edge: float = 0.25) -> SceneGeometry:
-    """Indoor Atlanta-world room: oblique convex outline, floor, ceiling and furniture boxes
+def make_room(rng: np.random.Generator, num_objects: int = 3, max_edge: float = 0.25,
+              shape: str = "convex") -> SceneGeometry:
+    """Indoor Atlanta-world room: an outline from ROOM_SHAPES[shape], floor, ceiling and furniture boxes
     (rotated about gravity, standing on the floor, near the walls)."""
-    polygon = room_polygon(rng)
+    if shape not in ROOM_SHAPES:
+        raise ValueError(f"unknown room shape {shape!r}; choose one of {sorted(ROOM_SHAPES)}")
+    polygon = ROOM_SHAPES[shape](rng)
     height = float(rng.uniform(2.6, 3.0))
     builder = _MeshBuilder()
     wall_color = np.array([0.80, 0.78, 0.74]) * rng.uniform(0.92, 1.05) + rng.uniform(-0.04, 0.04, 3)
@@ -240,7 +419,7 @@ def make_room(rng: np.random.Generator, num_objects: int = 3, max_edge: float = 
         verts, tris = tessellate_rectangle(a3, up, b3 - a3, max_edge)  # normal z x (b-a): inward for CCW
         tint = wall_color * rng.uniform(0.95, 1.03)
         builder.add(verts, tris, Surface(WALL, "wall", np.clip(tint, 0, 1), int(rng.integers(1 << 30)), a3, _unit(b3 - a3), np.array([0, 0, 1.0])))
-    pts, tris = tessellate_convex_polygon(polygon, max_edge)
+    pts, tris = tessellate_polygon(polygon, max_edge)
     floor_color = np.array([0.55, 0.38, 0.24]) if rng.random() < 0.5 else np.array([0.62, 0.60, 0.56])
     floor_texture = "floor_wood" if floor_color[0] < 0.6 else "floor_tiles"
     yaw0 = np.arctan2(*(polygon[1] - polygon[0])[::-1])
@@ -265,7 +444,9 @@ def make_room(rng: np.random.Generator, num_objects: int = 3, max_edge: float = 
             yaw = np.arctan2(along[1], along[0]) + rng.uniform(-0.35, 0.35)
             center = a + rng.uniform(0.25, 0.75) * (b - a) + inward * (size[1] / 2 + rng.uniform(0.15, 0.35))
             foot = _box_footprint(center, size, yaw)
-            if signed_distance_inside(foot, polygon).min() < 0.05:
+            if inside_distance(foot, polygon).min() < 0.05:
+                continue
+            if (signed_distance_inside(polygon, foot) > -0.05).any():  # a reflex corner of the room in the box
                 continue
             if any(_footprints_overlap(foot, other, 0.3) for other in obstacles):
                 continue
@@ -274,7 +455,8 @@ def make_room(rng: np.random.Generator, num_objects: int = 3, max_edge: float = 
             break
     for j, (foot, h) in enumerate(zip(obstacles, heights)):
         color = rng.uniform(0.15, 0.9, 3)
-        _add_prism(builder, foot, 0.0, h, OTHER, "object", OTHER, "object", color, int(rng.integers(1 << 30)), max_edge)
+        _add_prism(builder, foot, 0.0, h, OTHER, "object", OTHER, "object", color, int(rng.integers(1 << 30)), max_edge,
+                   part=j)
 
     vertices, triangles, labels, surface_ids = builder.arrays()
     walls = [_direction_deg(polygon[i], polygon[(i + 1) % len(polygon)]) for i in range(len(polygon))]
@@ -321,10 +503,10 @@ def make_urban_block(
             heights.append(float(rng.uniform(5.0, 14.0)))
             break
     building_count = len(obstacles)
-    for foot, h in zip(obstacles, heights):
+    for k, (foot, h) in enumerate(zip(obstacles, heights)):
         color = np.clip(np.array([0.70, 0.62, 0.52]) * rng.uniform(0.7, 1.15, 3), 0, 1)
         _add_prism(builder, foot, 0.0, h, WALL, "facade", OTHER, "roof", color, int(rng.integers(1 << 30)), max_edge,
-                   top_color=np.array([0.35, 0.33, 0.32]))
+                   top_color=np.array([0.35, 0.33, 0.32]), part=k)
         directions += [_direction_deg(foot[i], foot[(i + 1) % len(foot)]) for i in range(len(foot))]
     for j in range(num_objects):
         angle = base_angle + 2 * np.pi * (j + 0.5) / max(num_objects, 1)
@@ -333,7 +515,8 @@ def make_urban_block(
         h = float(rng.uniform(0.8, 1.8))
         obstacles.append(foot)
         heights.append(h)
-        _add_prism(builder, foot, 0.0, h, OTHER, "object", OTHER, "object", rng.uniform(0.15, 0.9, 3), int(rng.integers(1 << 30)), max_edge)
+        _add_prism(builder, foot, 0.0, h, OTHER, "object", OTHER, "object", rng.uniform(0.15, 0.9, 3), int(rng.integers(1 << 30)), max_edge,
+                   part=building_count + j)
     vertices, triangles, labels, surface_ids = builder.arrays()
     return SceneGeometry(
         kind="urban", vertices=vertices, triangles=triangles, face_labels=labels, face_surface=surface_ids,

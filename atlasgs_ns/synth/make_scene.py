@@ -18,12 +18,13 @@ import tyro
 
 from atlasgs_ns.file_modes import use_umask
 
-from .cameras import indoor_trajectory, intrinsics, urban_trajectory
-from .layout import CEILING, FLOOR, OTHER, WALL, SceneGeometry, make_room, make_urban_block
+from .cameras import TRAJECTORIES, indoor_trajectory, intrinsics, roam_trajectory, urban_trajectory
+from .layout import CEILING, FLOOR, OTHER, ROOM_SHAPES, WALL, SceneGeometry, is_convex, make_room, make_urban_block
 from .presets import get_preset
 from .priors import PriorErrorModel, depth_prior, normal_prior, pseudo_labels
 from .raycast import SceneRenderer
 from .sfm import covisible_pairs, triangulate_known_poses
+from .sfm_errors import SfmErrorModel, degrade_sfm
 from .world import WorldTransform
 from .writer import (
     dir_size,
@@ -38,7 +39,9 @@ from .writer import (
 
 CLASS_NAMES = {OTHER: "other", WALL: "wall", FLOOR: "floor", CEILING: "ceiling"}
 # independent random streams, so e.g. --rotate-world does not change the room or the cameras
-_LAYOUT, _CAMERAS, _WORLD, _RENDER, _PRIORS = range(5)
+_LAYOUT, _CAMERAS, _WORLD, _RENDER, _PRIORS, _SFM_ERRORS = range(6)
+CLOSE_FRACTION = 0.4
+"""Trajectory "close": the fraction of views that stand close to a wall (half of them looking at the ceiling)."""
 
 
 @dataclass
@@ -119,15 +122,30 @@ def make_scene(
     num_threads: int = 1,
     error_model: PriorErrorModel = PriorErrorModel(),
     verbose: bool = False,
+    room: str = "convex",
+    trajectory: Optional[str] = None,
+    sfm_errors: SfmErrorModel = SfmErrorModel(),
+    num_objects: Optional[int] = None,
+    num_buildings: Optional[int] = None,
+    suite: Optional[dict] = None,
 ) -> SceneSummary:
     """Generate a scene into out_dir (built in a temp folder beside it, renamed at the end).
 
     rotate_world: random world rotation and shift from the seed; rotation_deg: given xyz Euler angles
-    instead (shift still from the seed). num_views / width / height / supersample override the preset.
+    instead (shift still from the seed). num_views / width / height / supersample / num_objects /
+    num_buildings override the preset. room: indoor outline (layout.ROOM_SHAPES); trajectory: indoor camera
+    path (cameras.TRAJECTORIES; None: loop for a convex room, roam otherwise); sfm_errors: thinning and
+    outliers applied to the triangulated model; suite: the suite entry this scene is (recorded in scene.json).
     """
     t_start = time.perf_counter()
     out_dir, timings = Path(out_dir), {}
-    cfg = get_preset(preset).with_overrides(num_views=num_views, width=width, height=height, supersample=supersample)
+    cfg = get_preset(preset).with_overrides(num_views=num_views, width=width, height=height, supersample=supersample,
+                                            num_objects=num_objects, num_buildings=num_buildings)
+    if room not in ROOM_SHAPES:
+        raise ValueError(f"unknown room shape {room!r}; choose one of {sorted(ROOM_SHAPES)}")
+    trajectory = trajectory or ("loop" if room == "convex" else "roam")
+    if trajectory not in TRAJECTORIES:
+        raise ValueError(f"unknown trajectory {trajectory!r}; choose one of {list(TRAJECTORIES)}")
     _check_target(out_dir, overwrite)
     if compact_copy is not None:
         compact_copy = Path(compact_copy)
@@ -141,8 +159,14 @@ def make_scene(
     try:
         layout_rng = _stream(seed, _LAYOUT)
         if cfg.kind == "indoor":
-            geometry = make_room(layout_rng, cfg.num_objects, cfg.max_edge)
-            poses_canonical = indoor_trajectory(geometry, cfg.num_views, _stream(seed, _CAMERAS))
+            geometry = make_room(layout_rng, cfg.num_objects, cfg.max_edge, room)
+            if trajectory == "loop":
+                if not is_convex(geometry.floor_polygon):
+                    raise ValueError(f"trajectory loop needs a convex room; room {room!r} is not: use roam or close")
+                poses_canonical = indoor_trajectory(geometry, cfg.num_views, _stream(seed, _CAMERAS))
+            else:
+                poses_canonical = roam_trajectory(geometry, cfg.num_views, _stream(seed, _CAMERAS),
+                                                  CLOSE_FRACTION if trajectory == "close" else 0.0)
         else:
             geometry = make_urban_block(layout_rng, cfg.num_buildings, cfg.num_objects, cfg.max_edge)
             poses_canonical = urban_trajectory(geometry, cfg.num_views, _stream(seed, _CAMERAS))
@@ -165,7 +189,7 @@ def make_scene(
         for i, stem in enumerate(stems):
             view = renderer.render(K, cams_to_world[i], cfg.width, cfg.height, cfg.supersample, _stream(seed, _RENDER, i))
             prior_rng = _stream(seed, _PRIORS, i)
-            depth_p, params = depth_prior(view.depth, prior_rng, error_model, disparity)
+            depth_p, params = depth_prior(view.depth, prior_rng, error_model, disparity, view.objects)
             prior_params[stem] = params
             write_png_rgb(tmp / "images" / f"{stem}.png", view.rgb)
             write_png_gray(tmp / "semantics" / f"{stem}.png", pseudo_labels(view.labels, prior_rng, error_model))
@@ -184,12 +208,21 @@ def make_scene(
         work.mkdir()
         sfm = triangulate_known_poses(tmp / "images", dict(zip(names, cams_from_world)), K, work, pairs,
                                       num_threads=num_threads, seed=seed, quiet=not verbose)
-        sfm.reconstruction.write_binary(str(tmp / "sparse/0"))
         shutil.rmtree(work)
         timings["colmap"] = time.perf_counter() - t0
 
+        point_labels = _point_labels(sfm.reconstruction, geometry, renderer)
+        if not sfm_errors.is_identity():
+            record = degrade_sfm(sfm.reconstruction, point_labels, sfm_errors, _stream(seed, _SFM_ERRORS))
+            write_json(tmp / "gt/sfm_errors.json", {
+                "model": sfm_errors.to_dict(),
+                "dropped_per_class": {CLASS_NAMES[k]: v for k, v in record["dropped"].items()},
+                "outlier_offsets_m": {str(k): v for k, v in record["outliers"].items()},
+            })
+            point_labels = _point_labels(sfm.reconstruction, geometry, renderer)
+        sfm.reconstruction.write_binary(str(tmp / "sparse/0"))
         points = np.array([p.xyz for p in sfm.reconstruction.points3D.values()]).reshape(-1, 3)
-        point_labels = geometry.face_labels[renderer.closest_faces(points)] if len(points) else np.zeros(0, np.uint8)
+        point_labels = np.array(list(point_labels.values()), np.uint8)
         areas = _face_areas(geometry, world)
         classes = [c for c in (OTHER, WALL, FLOOR, CEILING) if (geometry.face_labels == c).any()]
         per_class = {CLASS_NAMES[c]: int((point_labels == c).sum()) for c in classes}
@@ -199,7 +232,8 @@ def make_scene(
         write_json(tmp / "gt/planes.json", planes_record(geometry, world))
         write_json(tmp / "gt/depth_prior_params.json", prior_params)
         write_json(tmp / "scene.json", _scene_json(preset, cfg, seed, world, rotate_world or rotation_deg is not None,
-                                                   disparity, error_model, K, per_class, per_m2))
+                                                   disparity, error_model, K, per_class, per_m2, room, trajectory,
+                                                   sfm_errors, suite))
         if compact_copy is not None:
             compact_copy.parent.mkdir(parents=True, exist_ok=True)
             tmp_compact = Path(tempfile.mkdtemp(dir=compact_copy.parent, prefix=f".{compact_copy.name}.tmp-"))
@@ -224,8 +258,18 @@ def make_scene(
     )
 
 
-def _scene_json(preset, cfg, seed, world, rotated, disparity, error_model, K, per_class, per_m2) -> dict:
-    return {
+def _point_labels(rec: pycolmap.Reconstruction, geometry: SceneGeometry, renderer: SceneRenderer) -> dict:
+    """Point id -> class of the ground-truth face nearest to the point (ids in the model's order)."""
+    ids = list(rec.points3D.keys())
+    if not ids:
+        return {}
+    points = np.array([rec.points3D[i].xyz for i in ids]).reshape(-1, 3)
+    return dict(zip(ids, geometry.face_labels[renderer.closest_faces(points)].tolist()))
+
+
+def _scene_json(preset, cfg, seed, world, rotated, disparity, error_model, K, per_class, per_m2, room, trajectory,
+                sfm_errors, suite) -> dict:
+    record = {
         "kind": cfg.kind,
         "units": "meters",
         "depth_prior": "disparity" if disparity else "depth",
@@ -250,6 +294,13 @@ def _scene_json(preset, cfg, seed, world, rotated, disparity, error_model, K, pe
             "sfm_points_per_m2": {k: round(v, 3) for k, v in per_m2.items()},
         },
     }
+    if cfg.kind == "indoor":
+        record["synthetic"].update(room=room, trajectory=trajectory)
+    if not sfm_errors.is_identity():
+        record["synthetic"]["sfm_errors"] = sfm_errors.to_dict()
+    if suite is not None:
+        record["synthetic"]["suite"] = suite
+    return record
 
 
 def write_compact_copy(src: Path, dst: Path) -> None:
@@ -302,16 +353,61 @@ class MakeSceneConfig:
     num_threads: int = 1
     """COLMAP threads; 1 keeps the SfM output reproducible."""
     verbose: bool = False
+    room: Literal["convex", "l", "u", "two-rooms", "corridor", "skewed-l"] = "convex"
+    """Indoor room outline (all but convex are non-convex; skewed-l has walls not at right angles)."""
+    trajectory: Optional[Literal["loop", "roam", "close"]] = None
+    """Indoor camera path: loop (convex rooms), roam (any room), close (roam with views close to bare walls and
+    up at the ceiling). Default: loop for a convex room, roam otherwise."""
+    suite: Optional[Literal["cpu", "gpu"]] = None
+    """Write the named scene suite into OUT/<scene> instead (cpu: 320x240, 24-40 views; gpu: the same scenes
+    at 640x480, 120 views); scenes already there are kept unless --overwrite. Other scene options are ignored."""
+    only: Optional[str] = None
+    """With --suite: only these comma-separated scene names."""
+    list_suite: bool = False
+    """With --suite: print the suite's scenes (name, held out, what it varies) and write nothing."""
+
+
+def make_suite(root: Path, suite: str, only: Optional[str] = None, overwrite: bool = False,
+               num_threads: int = 1, verbose: bool = False) -> list:
+    """Generate the suite's scenes into root/<name> (atlasgs_ns.synth.suite); a complete scene already there
+    (its scene.json written) is kept unless overwrite. Returns the summaries of the scenes made."""
+    from .suite import select, suite_scenes
+
+    made = []
+    for entry in select(suite_scenes(suite), only):
+        target = Path(root) / entry.name
+        if (target / "scene.json").is_file() and not overwrite:
+            print(f"{target}: exists, kept")
+            continue
+        summary = make_scene(target, overwrite=True, num_threads=num_threads, verbose=verbose,
+                             **entry.make_scene_kwargs(suite))
+        print(summary.format(), flush=True)
+        made.append(summary)
+    return made
 
 
 def entrypoint() -> None:
     cfg = tyro.cli(MakeSceneConfig)
+    if cfg.suite is not None:
+        from .suite import select, suite_scenes
+
+        if cfg.list_suite:
+            for entry in select(suite_scenes(cfg.suite), cfg.only):
+                print(f"{entry.name:14s} {'held out' if entry.held_out else 'tuning  '}  {entry.preset(cfg.suite):12s} "
+                      f"{entry.what}")
+            return
+        try:
+            make_suite(cfg.out_dir, cfg.suite, cfg.only, cfg.overwrite, cfg.num_threads, cfg.verbose)
+        except ValueError as err:
+            raise SystemExit(f"atlasgs-make-scene: {err}") from None
+        return
     try:
         summary = make_scene(
             cfg.out_dir, cfg.preset, cfg.seed, cfg.rotate_world, cfg.rotation_deg, cfg.disparity, cfg.compact_copy,
             cfg.overwrite, cfg.num_views, cfg.width, cfg.height, num_threads=cfg.num_threads, verbose=cfg.verbose,
+            room=cfg.room, trajectory=cfg.trajectory,
         )
-    except FileExistsError as err:
+    except (FileExistsError, ValueError) as err:
         raise SystemExit(f"atlasgs-make-scene: {err}") from None
     print(summary.format())
 

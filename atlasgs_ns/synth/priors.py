@@ -21,6 +21,8 @@ class PriorErrorModel:
     depth_shift_range: float = 0.5  # shift b = U(0, r) * s * median(depth)
     depth_warp: float = 0.04  # relative amplitude of the smooth multiplicative warp
     depth_noise: float = 0.0  # relative per-pixel noise (mono networks are smooth; keeps the compact copy small)
+    depth_object_range: float = 0.0  # per view, each object's depth times 1 + U(-r, r) (a mono net misjudges objects)
+    depth_edge_blur_px: float = 0.0  # Gaussian sigma (pixels) smearing the depth across its discontinuities
     normal_smooth_deg: float = 6.0  # amplitude of the smooth angular error field
     normal_pixel_deg: float = 8.0  # per-pixel angular noise on a random subset of pixels
     normal_pixel_fraction: float = 0.03  # that subset: sparse speckle keeps the 8-bit PNGs small
@@ -39,10 +41,32 @@ def smooth_field(rng: np.random.Generator, height: int, width: int, channels: in
     return field.reshape(height, width, channels) / 1.5
 
 
-def depth_prior(depth: np.ndarray, rng: np.random.Generator, model: PriorErrorModel, disparity: bool) -> tuple[np.ndarray, dict]:
+def blur_across_edges(x: np.ndarray, valid: np.ndarray, sigma: float, jump: float = 0.05) -> np.ndarray:
+    """x [H, W] smeared by a Gaussian of `sigma` pixels within ~2 sigma of its discontinuities (neighbours whose
+    values differ by more than `jump` relative), unchanged elsewhere; invalid pixels neither give nor take."""
+    xv = np.where(valid, x, 0.0).astype(np.float64)
+    ratio_x = np.abs(np.diff(xv, axis=1)) > jump * np.maximum(xv[:, 1:], xv[:, :-1])
+    ratio_y = np.abs(np.diff(xv, axis=0)) > jump * np.maximum(xv[1:], xv[:-1])
+    edges = np.zeros(x.shape, np.float32)
+    edges[:, 1:] += ratio_x & valid[:, 1:] & valid[:, :-1]
+    edges[:, :-1] += ratio_x & valid[:, 1:] & valid[:, :-1]
+    edges[1:] += ratio_y & valid[1:] & valid[:-1]
+    edges[:-1] += ratio_y & valid[1:] & valid[:-1]
+    size = int(2 * np.ceil(3 * sigma) + 1)
+    band = cv2.dilate((edges > 0).astype(np.uint8), np.ones((size, size), np.uint8)).astype(np.float32)
+    weight = np.clip(cv2.GaussianBlur(band, (size, size), sigma) * 1.5, 0.0, 1.0) * valid
+    mass = cv2.GaussianBlur(valid.astype(np.float64), (size, size), sigma)
+    blurred = cv2.GaussianBlur(xv, (size, size), sigma) / np.maximum(mass, 1e-9)
+    return np.where(valid, (1 - weight) * xv + weight * blurred, 0.0)
+
+
+def depth_prior(depth: np.ndarray, rng: np.random.Generator, model: PriorErrorModel, disparity: bool,
+                objects: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """Metric z-depth [H, W] (0 = no hit) -> affine-invariant prior [H, W] float32 (0 = invalid).
 
-    prior = s * x * (1 + warp) * (1 + noise) + b with x = depth (or 1/depth for disparity).
+    prior = s * blur(x * (1 + object error)) * (1 + warp) * (1 + noise) + b with x = depth (or 1/depth for
+    disparity); the object error (per object id of `objects` [H, W], model.depth_object_range) and the blur
+    across depth edges (model.depth_edge_blur_px) are off by default and then draw nothing from rng.
     Returns the prior and the per-image parameters {scale, shift}.
     """
     valid = depth > 0
@@ -54,8 +78,18 @@ def depth_prior(depth: np.ndarray, rng: np.random.Generator, model: PriorErrorMo
     shift = float(rng.uniform(0.0, model.depth_shift_range) * scale * median)
     warp = 1.0 + model.depth_warp * smooth_field(rng, h, w)[..., 0]
     noise = 1.0 + model.depth_noise * rng.standard_normal((h, w))
+    params = {"scale": scale, "shift": shift}
+    if model.depth_object_range > 0:
+        if objects is None:
+            raise ValueError("depth_object_range needs the per-pixel object ids")
+        ids = np.unique(objects[valid])
+        factors = 1.0 + rng.uniform(-model.depth_object_range, model.depth_object_range, len(ids))
+        x = np.where(valid, x * factors[np.searchsorted(ids, objects)].reshape(h, w) if len(ids) else x, 0.0)
+        params["object_factors"] = {str(int(k)): float(f) for k, f in zip(ids, factors)}
+    if model.depth_edge_blur_px > 0:
+        x = blur_across_edges(x, valid, model.depth_edge_blur_px)
     prior = np.where(valid, scale * x * warp * noise + shift, 0.0)
-    return prior.astype(np.float32), {"scale": scale, "shift": shift}
+    return prior.astype(np.float32), params
 
 
 def normal_prior(normals: np.ndarray, K: np.ndarray, rng: np.random.Generator, model: PriorErrorModel) -> np.ndarray:

@@ -25,6 +25,7 @@ class RenderedView:
     depth: np.ndarray
     labels: np.ndarray
     normals: np.ndarray
+    objects: np.ndarray | None = None  # int64 [H, W] object id of the surface hit (SceneGeometry.face_objects), -1 = no hit
 
 
 class SceneRenderer:
@@ -34,6 +35,7 @@ class SceneRenderer:
         self.geometry = geometry
         self.world = world
         self.sensor_noise = sensor_noise
+        self._face_objects = geometry.face_objects()
         vertices_world = world.apply(geometry.vertices)
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(
@@ -126,4 +128,7 @@ class SceneRenderer:
             color /= supersample**2
         color = color + rng.normal(0.0, self.sensor_noise, color.shape)
         rgb = np.round(np.clip(color, 0, 1) * 255).astype(np.uint8).reshape(height, width, 3)
-        return RenderedView(rgb, depth, labels.reshape(height, width), n_cam.reshape(height, width, 3).astype(np.float32))
+        objects = np.full(prim.shape, -1, np.int64)
+        objects[hit] = self._face_objects[prim[hit]]
+        return RenderedView(rgb, depth, labels.reshape(height, width), n_cam.reshape(height, width, 3).astype(np.float32),
+                            objects.reshape(height, width))
