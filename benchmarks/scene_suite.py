@@ -10,7 +10,7 @@ Parts, per scene:
                 points it sees (atlasgs_ns.data.prior_seeds, the dataparser's alignment, views without enough
                 points aligned to the others' seeds), the aligned maps fused by the project's TSDF, scored.
   exact-fusion  the true depth maps (gt/depth) fused the same way: what the views hold.
-  preset        `atlasgs-small` trained per --seeds, exported (ns-export atlasgs-mesh), scored with
+  preset        `atlasgs-small` (--method) trained per --seeds, exported (ns-export atlasgs-mesh), scored with
                 atlasgs-eval-mesh and atlasgs-eval-structure (gravity, floor / ceiling heights, wall directions).
   exact-prior   the same on a copy of the scene whose depth priors are its true depth maps.
 Missing suite scenes are generated first (`atlasgs-make-scene DIR --suite SUITE`). Every scene folder under
@@ -177,8 +177,12 @@ def run_fusion_part(part: str, member: Member, out: Path, voxel_size: Optional[f
     return {**result, **extra, "seconds": round(time.time() - started, 1)}
 
 
-def train_args(scene: Path, experiment: str, seed: int, steps: int, runs: Path) -> list:
-    return ["atlasgs-small", "--data", str(scene), "--max-num-iterations", str(steps), "--output-dir", str(runs),
+METHODS = ("atlasgs-small", "atlasgs")
+"""Presets the suite trains: atlasgs-small on the CPU, atlasgs (with --steps 3000 or more) on a GPU."""
+
+
+def train_args(scene: Path, experiment: str, seed: int, steps: int, runs: Path, method: str = "atlasgs-small") -> list:
+    return [method, "--data", str(scene), "--max-num-iterations", str(steps), "--output-dir", str(runs),
             "--experiment-name", experiment, "--pipeline.model.seed", str(seed), *NO_EVAL]
 
 
@@ -200,7 +204,7 @@ def structure_figures(mesh_dir: Path, scene: Path) -> dict:
 
 
 def run_training_part(part: str, member: Member, seed: int, out: Path, runs: Path, steps: int,
-                      voxel_size: Optional[float], env: dict) -> dict:
+                      voxel_size: Optional[float], env: dict, method: str = "atlasgs-small") -> dict:
     scene = member.path
     if part == "exact-prior":
         if not (scene / "gt/depth").is_dir():
@@ -212,8 +216,9 @@ def run_training_part(part: str, member: Member, seed: int, out: Path, runs: Pat
             make_exact_copy(scene, exact)
         scene = exact
     tag = f"{member.name}-{part}-s{seed}"
+    (out / "runs").mkdir(parents=True, exist_ok=True)
     started = time.time()
-    result = train_export_evaluate(tag, train_args(scene, tag, seed, steps, runs / "runs"), scene, out / "runs",
+    result = train_export_evaluate(tag, train_args(scene, tag, seed, steps, runs / "runs", method), scene, out / "runs",
                                    voxel_size, backend="auto", env=env)
     if "error" not in result:
         result.update(structure_figures(out / "runs" / f"{tag}_mesh", scene))
@@ -255,9 +260,11 @@ def _fmt(value, digits: int = 1, scale: float = 1.0) -> str:
 
 def scene_rows(data: dict) -> List[dict]:
     """One summary row per scene: baseline / exact fusion F1 and CD, preset and exact-prior F1 (mean, worst and
-    best over seeds), CD and structure errors (means of the absolute errors over seeds)."""
+    best over seeds), CD and structure errors (means of the absolute errors over seeds); tuning scenes first,
+    then held-out, then real, each in suite order."""
     rows = []
-    for name, facts in data["scenes"].items():
+    ordered = sorted(data["scenes"].items(), key=lambda kv: (GROUPS.index(kv[1]["group"]), kv[1].get("order", 0), kv[0]))
+    for name, facts in ordered:
         res = {k: v for k, v in data["results"].items() if k.split("/")[0] == name and "error" not in v}
 
         def runs(part):
@@ -365,13 +372,13 @@ def plot(path: Path, data: dict) -> None:
         if field == "preset_F1":
             lo = np.array([np.nan if r["preset_F1_worst"] is None else r["preset_F1"] - r["preset_F1_worst"] for r in rows])
             hi = np.array([np.nan if r["preset_F1_best"] is None else r["preset_F1_best"] - r["preset_F1"] for r in rows])
-            err = np.nan_to_num(np.stack([lo, hi]))
-        ax.bar(x + (j - 1.5) * width, np.nan_to_num(vals), width, label=label, color=color, yerr=err, capsize=2, zorder=2)
+            err = None if np.isnan(lo).all() else np.nan_to_num(np.stack([lo, hi]))
+        ax.bar(x + (j - 1.5) * width, vals, width, label=label, color=color, yerr=err, capsize=2, zorder=2)
     names = [r["scene"] + {"tuning": "", "held-out": "\n(held out)", "real": "\n(real)"}[r["group"]] for r in rows]
     ax.set_xticks(x, names, rotation=45, ha="right", fontsize=8)
     ax.set_ylabel("mesh F1 (%)")
     ax.set_ylim(0, 100)
-    ax.legend(fontsize=7, loc="lower left")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     ax.set_title("scene suite: F1 per scene (shaded: held out / real)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -398,6 +405,7 @@ def main(argv: Optional[List[str]] = None) -> None:
     ap.add_argument("--exact-seeds", nargs="+", type=int, default=None,
                     help="model seeds of the exact-prior part (default: --seeds)")
     ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--method", choices=METHODS, default="atlasgs-small", help="the preset trained")
     ap.add_argument("--voxel-size", type=float, default=None,
                     help=f"TSDF voxel (m) of every fusion and export; default {INDOOR_VOXEL_M} indoors, the exporter's outdoors")
     ap.add_argument("--jobs", type=int, default=2, help="trainings at once, one CPU thread each")
@@ -410,8 +418,8 @@ def main(argv: Optional[List[str]] = None) -> None:
     runs = args.runs or args.out / "work"
     scenes = members(args.suite, args.scenes_dir, args.scenes, extra_root)
     data = load_results(args.out / "results.json")
-    for m in scenes:
-        data["scenes"][m.name] = {**scene_facts(m.path), "group": m.group, "path": str(m.path)}
+    for order, m in enumerate(scenes):
+        data["scenes"][m.name] = {**scene_facts(m.path), "group": m.group, "path": str(m.path), "order": order}
     jobs = pending_jobs(scenes, args.parts, args.seeds, data["results"], args.exact_seeds)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "ATLASGS_CPU_THREADS": "1"}
     def voxel(m: Member) -> Optional[float]:
@@ -426,7 +434,10 @@ def main(argv: Optional[List[str]] = None) -> None:
 
     def one(job):
         m, part, seed = job
-        return job, run_training_part(part, m, seed, args.out, runs, args.steps, voxel(m), env)
+        try:
+            return job, run_training_part(part, m, seed, args.out, runs, args.steps, voxel(m), env, args.method)
+        except Exception as err:  # one broken entry is recorded and retried on resume, the others go on
+            return job, {"error": f"{type(err).__name__}: {err}"}
 
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         for (m, part, seed), result in pool.map(one, training):
