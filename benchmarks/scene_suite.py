@@ -288,7 +288,10 @@ def scene_rows(data: dict) -> List[dict]:
                         f"{part}_CD": avg(r, "CD"), f"{part}_gravity_deg": avg(r, "gravity_error_deg"),
                         f"{part}_floor_cm": avg(r, "floor_height_error_m", 100.0),
                         f"{part}_ceiling_cm": avg(r, "ceiling_height_error_m", 100.0),
-                        f"{part}_wall_dir_max_deg": avg(r, "wall_dir_max_deg")})
+                        f"{part}_wall_dir_max_deg": avg(r, "wall_dir_max_deg"),
+                        # indoor runs whose export found no ceiling (the truth has one): said, not averaged away
+                        f"{part}_no_ceiling": sum(x.get("ceiling_height_error_m") is None and "structure_error" not in x
+                                                  for x in r) if facts["kind"] == "indoor" else 0})
         rows.append(row)
     return rows
 
@@ -311,7 +314,9 @@ def table(data: dict) -> str:
                 f"| {r['scene']}", str(r["views"]), str(r["sfm_points"]), str(r["views_under_10_points"]),
                 _fmt(r["baseline_F1"]), _fmt(r["baseline_CD"], 2), _fmt(r["exact-fusion_F1"]),
                 _fmt(r["preset_F1"]) + spread, _fmt(r["preset_CD"], 2), _fmt(r["exact-prior_F1"]),
-                _fmt(r["preset_gravity_deg"], 2), _fmt(r["preset_floor_cm"]), _fmt(r["preset_ceiling_cm"]),
+                _fmt(r["preset_gravity_deg"], 2), _fmt(r["preset_floor_cm"]),
+                _fmt(r["preset_ceiling_cm"]) + (f" (no ceiling in {r['preset_no_ceiling']} of {r['preset_seeds']})"
+                                                if r["preset_no_ceiling"] else ""),
                 _fmt(r["preset_wall_dir_max_deg"]) + " |"]))
         text.append("")
     text += ["### group means (scenes with the part measured)", "",

@@ -58,7 +58,9 @@ def _fake(tmp_path: Path) -> dict:
                "a/preset/1": {"F1": 60.0, "CD": 5.0, "gravity_error_deg": 0.3, "floor_height_error_m": -0.01,
                               "ceiling_height_error_m": 0.01, "wall_dir_max_deg": 2.0},
                "b/baseline/-": {"F1": 30.0, "CD": 12.0},
-               "b/preset/42": {"error": "training failed (see log)"}}
+               "b/preset/42": {"error": "training failed (see log)"},
+               "b/preset/1": {"F1": 20.0, "CD": 30.0, "gravity_error_deg": 2.0, "floor_height_error_m": 0.1,
+                              "ceiling_height_error_m": None, "wall_dir_max_deg": 9.0}}
     return {"scenes": scenes, "results": results}
 
 
@@ -67,7 +69,7 @@ def test_pending_jobs_skip_done_entries_and_retry_failed_ones(tmp_path):
     members = [suite_bench.Member("a", tmp_path, "tuning"), suite_bench.Member("b", tmp_path, "held-out")]
     jobs = suite_bench.pending_jobs(members, ["baseline", "exact-fusion", "preset"], [42, 1], data["results"])
     names = [(m.name, part, seed) for m, part, seed in jobs]
-    assert names == [("b", "exact-fusion", None), ("b", "preset", 42), ("b", "preset", 1)]
+    assert names == [("b", "exact-fusion", None), ("b", "preset", 42)]  # b/preset/1 is done, 42 failed
 
 
 def test_rows_table_csv_and_plot(tmp_path):
@@ -76,15 +78,17 @@ def test_rows_table_csv_and_plot(tmp_path):
     a = rows["a"]
     assert a["preset_F1"] == 55.0 and a["preset_F1_worst"] == 50.0 and a["preset_F1_best"] == 60.0
     assert a["preset_floor_cm"] == pytest.approx(1.5) and a["preset_wall_dir_max_deg"] == 3.0
-    assert rows["b"]["preset_F1"] is None and rows["b"]["baseline_F1"] == 30.0
+    assert rows["b"]["preset_F1"] == 20.0 and rows["b"]["baseline_F1"] == 30.0 and rows["b"]["preset_seeds"] == 1
+    assert rows["b"]["preset_no_ceiling"] == 1 and a["preset_no_ceiling"] == 0
     text = suite_bench.table(data)
     assert text.index("### tuning") < text.index("### held-out")
     assert "| a | 32 | 100 | 3 | 40.0 | 9.00 | 97.0 | 55.0 (50.0-60.0) |" in text
-    assert "| held-out | 1 | 30.0 (1) | - | - | - |" in text
+    assert "| held-out | 1 | 30.0 (1) | - | 20.0 (1) | - |" in text
+    assert "- (no ceiling in 1 of 1)" in text  # a run without a ceiling is said so
     suite_bench.write_outputs(tmp_path, data)
     assert json.loads((tmp_path / "results.json").read_text()) == data
     with (tmp_path / "results.csv").open() as handle:
         table = list(csv.DictReader(handle))
-    assert len(table) == 6 and {r["group"] for r in table} == {"tuning", "held-out"}
+    assert len(table) == 7 and {r["group"] for r in table} == {"tuning", "held-out"}
     assert next(r for r in table if r["part"] == "baseline" and r["scene"] == "a")["aligned_unaligned"] == "2"
     assert (tmp_path / "f1_per_scene.png").stat().st_size > 1000
