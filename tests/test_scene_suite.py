@@ -29,6 +29,7 @@ def affine_scene(tmp_path_factory):
     return scene
 
 
+@pytest.mark.slow  # generates a scene (COLMAP) and fuses it
 def test_baseline_aligns_each_prior_to_the_sfm_depths(affine_scene):
     frames, counts = suite_bench.baseline_frames(affine_scene)
     assert counts["sfm"] >= 1 and sum(counts.values()) == 12 and len(frames) == counts["sfm"] + counts["seeds"]
@@ -42,6 +43,7 @@ def test_baseline_aligns_each_prior_to_the_sfm_depths(affine_scene):
         assert np.median(np.abs(raw - gt[valid]) / gt[valid]) > 0.2  # what the alignment undid
 
 
+@pytest.mark.slow  # generates a scene (COLMAP) and fuses it
 def test_exact_fusion_scores_near_perfect(affine_scene, tmp_path):
     member = suite_bench.Member("s", affine_scene, "tuning")
     result = suite_bench.run_fusion_part("exact-fusion", member, tmp_path, None)

@@ -141,6 +141,7 @@ def _labels_and_distances(scene: Path):
     return rec, ids, labels[closest["primitive_ids"].numpy()], dist
 
 
+@pytest.mark.slow  # generates a scene (COLMAP)
 def test_non_convex_scene_passes_the_contract_check(l_scene, capsys):
     assert run_check(l_scene.out_dir) == 0, capsys.readouterr()
     meta = json.loads((l_scene.out_dir / "scene.json").read_text())["synthetic"]
@@ -150,6 +151,7 @@ def test_non_convex_scene_passes_the_contract_check(l_scene, capsys):
     assert l_scene.num_points3D > 0
 
 
+@pytest.mark.slow  # generates a scene (COLMAP)
 def test_sfm_thinning_per_class_and_heavy_tailed_offsets(l_scene):
     rec, ids, labels, dist = _labels_and_distances(l_scene.out_dir)
     assert np.median(dist) < 0.02  # the clean triangulation lies on the surface
@@ -187,6 +189,7 @@ def test_sfm_thinning_per_class_and_heavy_tailed_offsets(l_scene):
     assert np.mean(samples > 6 * median) > 0.02  # a normal: 1e-8 beyond 6 of its medians
 
 
+@pytest.mark.slow  # generates a scene (COLMAP)
 def test_suite_scene_is_deterministic_and_its_sfm_errors_recorded(tmp_path):
     entry = next(s for s in CPU_SCENES if s.name == "ho-l-close")
     kwargs = {**entry.make_scene_kwargs("cpu"), "num_views": 10, "width": 200, "height": 150}
