@@ -102,8 +102,7 @@ def baseline_frames(scene: Path) -> tuple:
     prior_kind = contract.read_scene_json(scene).depth_prior
     _, _, alignments = depth_prior_seed_points(
         model, views, [priors[Path(v.name).stem] for v in views], None, prior_kind, ALIGNMENT_REFERENCE_STRIDE,
-        max_relative_error=config.depth_seed_max_error, gain_nodes=config.depth_prior_gain_nodes,
-        gain_smoothness=config.depth_prior_gain_smoothness)
+        max_relative_error=config.depth_seed_max_error)
     frames, counts = [], {"sfm": 0, "seeds": 0, "unaligned": 0}
     for view, alignment in zip(views, alignments):
         if not usable(alignment, config.depth_seed_max_error):
