@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import shutil
 import sys
@@ -58,6 +57,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from atlasgs_ns.fusion import DepthFrame, TriangleMesh, fuse_tsdf, write_mesh  # noqa: E402
+from atlasgs_ns.synth.make_scene import move_into_place  # noqa: E402
 from atlasgs_ns.synth.priors import (  # noqa: E402
     IGNORE_LABEL, PriorErrorModel, depth_prior, normal_prior, pseudo_labels)
 from atlasgs_ns.synth.sfm import covisible_pairs, triangulate_known_poses  # noqa: E402
@@ -335,7 +335,7 @@ def convert(src: Path, out_dir: Path, settings: ConvertSettings = ConvertSetting
             "timings": {k: round(v, 1) for k, v in timings.items()},
         }
         write_json(tmp / "scene.json", _scene_json(s, structure, error_model, summary, source_record))
-        _replace(tmp, out_dir)
+        move_into_place(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -376,17 +376,6 @@ def _scene_json(s: ConvertSettings, structure: StructureSettings, error_model: P
             **summary,
         },
     }
-
-
-def _replace(tmp: Path, target: Path) -> None:
-    """Rename the finished folder onto target; an old target is moved aside first and removed last."""
-    old = None
-    if target.exists():
-        old = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.old-"))
-        os.replace(target, old / "content")
-    os.replace(tmp, target)
-    if old is not None:
-        shutil.rmtree(old)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

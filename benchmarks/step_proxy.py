@@ -190,6 +190,25 @@ def measure_render(trainer, frames: int, cuda: bool) -> Dict:
     return counts
 
 
+def _phase_table(per: Dict[str, Dict], labels: List[str], total_label: str) -> List[str]:
+    """Markdown rows: launches and syncs of each phase (most launches first, the raster core last) per mode, then
+    the sum outside the raster core and the whole step (or frame)."""
+    names = sorted({p for v in per.values() for p in v["phases"]},
+                   key=lambda p: (CORE_PREFIX in p, -max(v["phases"].get(p, {}).get("launches", 0)
+                                                         for v in per.values())))
+    lines = ["| phase | " + " | ".join(f"{m} launches | {m} syncs" for m in labels) + " |",
+             "|---|" + "---|---|" * len(labels)]
+    for p in names:
+        cells = [f"{v['phases'].get(p, {}).get('launches', 0):g} | {v['phases'].get(p, {}).get('syncs', 0):g}"
+                 for v in per.values()]
+        lines.append(f"| {p} | " + " | ".join(cells) + " |")
+    lines.append("| **outside the raster core** | " + " | ".join(
+        f"**{v['outside_core']['launches']:g}** | **{v['outside_core']['syncs']:g}**" for v in per.values()) + " |")
+    lines.append(f"| {total_label} | " + " | ".join(
+        f"{v['launches_per_step']:g} | {v['syncs_per_step']:g}" for v in per.values()) + " |")
+    return lines
+
+
 def tables(results: Dict[str, Dict]) -> str:
     """Markdown: per measured phase of the schedule, launches and syncs per step phase by phase, per mode."""
     parts = []
@@ -198,22 +217,7 @@ def tables(results: Dict[str, Dict]) -> str:
         per = {label: results[label]["phases"][sched] for label in labels}
         first = per[labels[0]]
         parts.append(f"### {sched} steps {first['measured_steps']} ({first['anchors']} anchors)\n")
-        names = sorted({p for v in per.values() for p in v["phases"]},
-                       key=lambda p: (CORE_PREFIX in p, -max(v["phases"].get(p, {}).get("launches", 0)
-                                                             for v in per.values())))
-        lines = ["| phase | " + " | ".join(f"{m} launches | {m} syncs" for m in labels) + " |",
-                 "|---|" + "---|---|" * len(labels)]
-        for p in names:
-            cells = []
-            for v in per.values():
-                row = v["phases"].get(p, {"launches": 0, "syncs": 0})
-                cells.append(f"{row['launches']:g} | {row['syncs']:g}")
-            lines.append(f"| {p} | " + " | ".join(cells) + " |")
-        lines.append("| **outside the raster core** | " + " | ".join(
-            f"**{v['outside_core']['launches']:g}** | **{v['outside_core']['syncs']:g}**" for v in per.values()) + " |")
-        lines.append("| whole step | " + " | ".join(
-            f"{v['launches_per_step']:g} | {v['syncs_per_step']:g}" for v in per.values()) + " |")
-        parts.append("\n".join(lines))
+        parts.append("\n".join(_phase_table(per, labels, "whole step")))
         for label, v in per.items():
             rows = [r for r in v["syncs_by_origin"] if CORE_PREFIX not in r["phase"]]
             if rows:
@@ -223,21 +227,7 @@ def tables(results: Dict[str, Dict]) -> str:
         parts.append("")
     if all("render" in results[m] for m in labels):
         parts.append("### render without gradients, per frame\n")
-        per = {m: results[m]["render"] for m in labels}
-        names = sorted({p for v in per.values() for p in v["phases"]},
-                       key=lambda p: (CORE_PREFIX in p, -max(v["phases"].get(p, {}).get("launches", 0)
-                                                             for v in per.values())))
-        lines = ["| phase | " + " | ".join(f"{m} launches | {m} syncs" for m in labels) + " |",
-                 "|---|" + "---|---|" * len(labels)]
-        for p in names:
-            cells = [f"{v['phases'].get(p, {}).get('launches', 0):g} | {v['phases'].get(p, {}).get('syncs', 0):g}"
-                     for v in per.values()]
-            lines.append(f"| {p} | " + " | ".join(cells) + " |")
-        lines.append("| **outside the raster core** | " + " | ".join(
-            f"**{v['outside_core']['launches']:g}** | **{v['outside_core']['syncs']:g}**" for v in per.values()) + " |")
-        lines.append("| whole frame | " + " | ".join(
-            f"{v['launches_per_step']:g} | {v['syncs_per_step']:g}" for v in per.values()) + " |")
-        parts.append("\n".join(lines))
+        parts.append("\n".join(_phase_table({m: results[m]["render"] for m in labels}, labels, "whole frame")))
     return "\n".join(parts)
 
 

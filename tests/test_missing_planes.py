@@ -24,6 +24,13 @@ def _room_points(rng, n_floor=300, n_ceiling=300, ceiling_height=2.5, noise=0.00
     return floor, ceiling
 
 
+def _quiet_sfm_planes(xyz, labels, cameras):
+    """The SfM estimate, its warnings (missing planes) silenced."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return estimate_planes(xyz, labels, cameras, config=CFG)
+
+
 def test_a_ceiling_without_sfm_points_comes_from_the_prior_points():
     rng = np.random.default_rng(0)
     floor, _ = _room_points(rng)
@@ -45,9 +52,7 @@ def test_prior_points_that_disagree_on_a_height_give_no_ceiling():
     rng = np.random.default_rng(1)
     floor, _ = _room_points(rng)
     cameras = np.array([[0.0, 0.0, 1.4]])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        sfm = estimate_planes(floor, np.full(len(floor), 2), cameras, config=CFG)
+    sfm = _quiet_sfm_planes(floor, np.full(len(floor), 2), cameras)
     scattered = np.column_stack([rng.uniform(-2, 2, (300, 2)), rng.uniform(2.0, 3.0, 300)])
     with pytest.warns(PlaneInitWarning, match="ceiling points agree on one height"):
         filled = fill_missing_planes(sfm, scattered, np.full(300, 3), cameras, config=CFG)
@@ -58,9 +63,9 @@ def test_without_sfm_gravity_all_planes_come_from_the_prior_points():
     rng = np.random.default_rng(2)
     floor, ceiling = _room_points(rng)
     cameras = np.array([[0.0, 0.0, 1.4]])
+    sfm = _quiet_sfm_planes(np.zeros((0, 3)), np.zeros(0), cameras)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        sfm = estimate_planes(np.zeros((0, 3)), np.zeros(0), cameras, config=CFG)
         filled = fill_missing_planes(sfm, np.concatenate([floor, ceiling]),
                                      np.r_[np.full(len(floor), 2), np.full(len(ceiling), 3)], cameras, config=CFG)
     assert sfm.gravity is None

@@ -86,7 +86,7 @@ def _check_target(path: Path, overwrite: bool) -> None:
         raise FileExistsError(f"{path} exists and is not empty; pass --overwrite to replace it")
 
 
-def _move_into_place(tmp: Path, target: Path) -> None:
+def move_into_place(tmp: Path, target: Path) -> None:
     """Rename the finished temp folder onto target; an old target is moved aside first and removed last."""
     old = None
     if target.exists():
@@ -242,9 +242,9 @@ def make_scene(
         seconds = time.perf_counter() - t_start
         size = dir_size(tmp)
         compact_bytes = dir_size(tmp_compact) if tmp_compact is not None else None
-        _move_into_place(tmp, out_dir)
+        move_into_place(tmp, out_dir)
         if tmp_compact is not None:
-            _move_into_place(tmp_compact, compact_copy)
+            move_into_place(tmp_compact, compact_copy)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         if tmp_compact is not None:
