@@ -37,7 +37,7 @@ def prior_alignments(scene: Path) -> tuple:
     """(views sorted by name, their depth-prior files, their alignments as the dataparser aligns them, the prior
     kind of scene.json: "depth" or "disparity")."""
     from atlasgs_ns.data import contract
-    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract.sparse_model import read_colmap_model
     from atlasgs_ns.data.prior_seeds import depth_prior_seed_points
 
     kind = json.loads((scene / "scene.json").read_text())["depth_prior"]

@@ -28,7 +28,7 @@ CLASSES = {1: "wall", 2: "floor", 3: "ceiling", 0: "other"}
 def measure(scene: Path) -> dict:
     import atlasgs_ns
     from atlasgs_ns.data import contract
-    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract.sparse_model import read_colmap_model
     from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig, split_indices
     from atlasgs_ns.data.prior_seeds import depth_prior_seed_points, usable
 

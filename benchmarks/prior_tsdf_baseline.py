@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from atlasgs_ns.data import contract
-from atlasgs_ns.data.colmap_model import read_colmap_model
+from atlasgs_ns.data.contract.sparse_model import read_colmap_model
 from atlasgs_ns.data.prior_seeds import align_prior, sfm_references
 from atlasgs_ns.eval.eval_mesh import EvalMeshArgs, run_eval_mesh
 from atlasgs_ns.fusion import DepthFrame, fuse_tsdf, write_mesh

@@ -75,7 +75,7 @@ def members(suite: str, scenes_dir: Path, names: Optional[str], extra_root: Opti
 
 def scene_facts(scene: Path) -> dict:
     """Views, SfM points per class and how many views see fewer than 10 points (from scene.json / sparse/0)."""
-    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract.sparse_model import read_colmap_model
     from atlasgs_ns.data.contract import find_sparse_dir
 
     model = read_colmap_model(find_sparse_dir(scene))
@@ -90,7 +90,7 @@ def scene_facts(scene: Path) -> dict:
 def baseline_frames(scene: Path) -> tuple:
     """(DepthFrames of the priors aligned to SfM as the dataparser aligns them, alignment counts)."""
     from atlasgs_ns.data import contract
-    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract.sparse_model import read_colmap_model
     from atlasgs_ns.data.dataparser import ALIGNMENT_REFERENCE_STRIDE, AtlasGSDataParserConfig
     from atlasgs_ns.data.prior_seeds import depth_prior_seed_points, usable
     from atlasgs_ns.fusion.frames import DepthFrame
@@ -118,7 +118,7 @@ def baseline_frames(scene: Path) -> tuple:
 
 def exact_frames(scene: Path) -> list:
     """DepthFrames of the true depth maps (gt/depth/<stem>.npy) at the model's poses."""
-    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract.sparse_model import read_colmap_model
     from atlasgs_ns.data.contract import find_sparse_dir
     from atlasgs_ns.fusion.frames import DepthFrame
 

@@ -117,7 +117,7 @@ def scene_frames(scene: Path) -> list[DepthFrame]:
     """gt/depth, images and sparse/0 poses of a synthetic scene."""
     from PIL import Image
 
-    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract.sparse_model import read_colmap_model
 
     frames = []
     for view in sorted(read_colmap_model(scene / "sparse/0").views, key=lambda v: v.name):

@@ -20,12 +20,12 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 def test_valid_scene_summary(tiny_scene, capsys):
     assert main([str(tiny_scene)]) == 0
     out, err = capsys.readouterr()
-    rec = contract.read_sparse_model(tiny_scene / "sparse/0")
+    rec = contract.read_colmap_model(tiny_scene / "sparse/0")
     files = contract.list_map_files(tiny_scene / "semantics")
     counts = vote_point_labels(rec, lambda s: contract.read_semantics(files[s], (24, 32))[0]).class_counts()
     assert err == ""
     assert "images/          4 file(s) (png), size 24x32 (HxW)" in out
-    assert f"sparse/0 (bin): 1 camera(s) (PINHOLE), 4 registered image(s), {rec.num_points3D()} SfM points" in out
+    assert f"sparse/0 (bin): 1 camera(s) (PINHOLE), 4 registered image(s), {len(rec.point_ids)} SfM points" in out
     assert "depth_priors/    4 file(s) (npy), kind: depth" in out
     assert "normal_priors/   4 file(s) (npy)" in out
     expected = ", ".join(f"{name} {n}" for name, n in counts.items())

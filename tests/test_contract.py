@@ -73,9 +73,9 @@ def test_valid_scene_layouts(make_tiny_scene, layout):
 
     report = contract.validate_scene(scene)
     assert report.ok, report.problems
-    rec = report.reconstruction
-    assert rec.num_reg_images() == 4 and rec.num_points3D() > 50
-    assert [c.model_name for c in rec.cameras.values()] == ["PINHOLE"]
+    model = report.model
+    assert len(model.views) == 4 and len(model.point_ids) > 50
+    assert [c.model_name for c in model.cameras.values()] == ["PINHOLE"]
 
 
 def test_factory_is_fast_and_refuses_non_empty_folder(tmp_path):
@@ -360,10 +360,10 @@ def test_truncated_binary_model_is_an_error_not_a_crash(tiny_scene, name):
     for keep in (0, 5, len(original) // 3, len(original) - 1):
         path.write_bytes(original[:keep])
         with raises_naming(path, "truncated or corrupt COLMAP binary"):
-            contract.read_sparse_model(tiny_scene / "sparse/0")
+            contract.read_colmap_model(tiny_scene / "sparse/0")
     path.write_bytes(original + b"\0\0\0")
     with raises_naming(path, "3 unexpected bytes"):
-        contract.read_sparse_model(tiny_scene / "sparse/0")
+        contract.read_colmap_model(tiny_scene / "sparse/0")
 
 
 def test_text_model_cut_at_a_line_boundary(make_tiny_scene):
@@ -372,11 +372,11 @@ def test_text_model_cut_at_a_line_boundary(make_tiny_scene):
     lines = points.read_text().splitlines(keepends=True)
     points.write_text("".join(lines[:-10]))
     with raises_naming(points, "inconsistent with images.txt", "truncated file?"):
-        contract.read_sparse_model(scene / "sparse/0")
+        contract.read_colmap_model(scene / "sparse/0")
     images = scene / "sparse/0/images.txt"
     images.write_text(images.read_text()[:300])
     with raises_naming(scene / "sparse/0", "cannot read the COLMAP txt model"):
-        contract.read_sparse_model(scene / "sparse/0")
+        contract.read_colmap_model(scene / "sparse/0")
 
 
 def test_distorted_camera_and_empty_model_are_errors(make_tiny_scene):
@@ -384,14 +384,16 @@ def test_distorted_camera_and_empty_model_are_errors(make_tiny_scene):
     cameras = scene / "sparse/0/cameras.txt"
     cameras.write_text(cameras.read_text().replace("PINHOLE 32 24 16 16 16 12", "OPENCV 32 24 16 16 16 12 0.1 0 0 0"))
     with raises_naming(cameras, "camera 1 has model OPENCV", "image_undistorter"):
-        contract.read_sparse_model(scene / "sparse/0")
+        contract.read_colmap_model(scene / "sparse/0")
 
     scene = make_tiny_scene()
     rec = pycolmap.Reconstruction(str(scene / "sparse/0"))
     rec.delete_all_points2D_and_points3D()
     rec.write_binary(str(scene / "sparse/0"))
     with raises_naming(scene / "sparse/0/points3D.bin", "no 3D points"):
-        contract.read_sparse_model(scene / "sparse/0")
+        contract.read_colmap_model(scene / "sparse/0")
+    cameras_only = contract.read_colmap_model(scene / "sparse/0", need_points=False)  # what mesh evaluation reads
+    assert len(cameras_only.views) == 4 and len(cameras_only.point_ids) == 0
 
 
 def test_model_images_must_exist_and_match_camera_size(tiny_scene):
@@ -412,14 +414,27 @@ def without_pycolmap(monkeypatch):
 
 def test_model_checks_without_pycolmap_match_pycolmaps(make_tiny_scene, monkeypatch):
     scene = make_tiny_scene()
-    rec = contract.read_sparse_model(scene / "sparse/0")
+    for text_model in (False, True):
+        sparse_dir = make_tiny_scene(text_model=text_model) / "sparse/0"
+        with_pycolmap = contract.read_colmap_model(sparse_dir)
+        with monkeypatch.context() as m:
+            m.setitem(__import__("sys").modules, "pycolmap", None)
+            with_nerfstudio = contract.read_colmap_model(sparse_dir)
+        # bit-identical arrays from both parsers: training must not depend on which one is installed
+        assert with_pycolmap.cameras.keys() == with_nerfstudio.cameras.keys()
+        for i, camera in with_pycolmap.cameras.items():
+            other = with_nerfstudio.cameras[i]
+            assert (camera.model_name, camera.width, camera.height) == (other.model_name, other.width, other.height)
+            np.testing.assert_array_equal(camera.params, other.params)
+        assert [v.name for v in with_pycolmap.views] == [v.name for v in with_nerfstudio.views]
+        for a, b in zip(with_pycolmap.views, with_nerfstudio.views):
+            assert (a.camera_id, a.width, a.height) == (b.camera_id, b.width, b.height)
+            for field in ("world_to_camera", "K", "keypoints_xy", "keypoint_point_ids"):
+                np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+        for field in ("point_ids", "points_xyz", "points_rgb", "points_error"):
+            np.testing.assert_array_equal(getattr(with_pycolmap, field), getattr(with_nerfstudio, field))
+        assert with_pycolmap.num_observations == with_nerfstudio.num_observations > 0
     monkeypatch.setitem(__import__("sys").modules, "pycolmap", None)
-    summary = contract.read_sparse_model(scene / "sparse/0")
-    assert isinstance(summary, contract.SparseModelSummary)
-    assert {i: (im.name, im.camera_id) for i, im in summary.images.items()} == {
-        i: (im.name, im.camera_id) for i, im in rec.images.items()}
-    assert {i: (c.model_name, c.width, c.height) for i, c in summary.cameras.items()} == {
-        i: (c.model_name, c.width, c.height) for i, c in rec.cameras.items()}
     contract.check_scene_files(scene)  # the check training runs passes on a good scene
 
     save_png(scene / "images/img_002.png", np.zeros((24, 30, 3), np.uint8))
@@ -433,25 +448,25 @@ def test_bad_models_are_the_same_errors_without_pycolmap(make_tiny_scene, withou
     original = path.read_bytes()
     path.write_bytes(original[: len(original) - 1])
     with raises_naming(path, "truncated or corrupt COLMAP binary"):
-        contract.read_sparse_model(scene / "sparse/0")
+        contract.read_colmap_model(scene / "sparse/0")
     path.write_bytes(original + b"\0\0\0")
     with raises_naming(path, "3 unexpected bytes"):
-        contract.read_sparse_model(scene / "sparse/0")
+        contract.read_colmap_model(scene / "sparse/0")
 
     scene = make_tiny_scene(text_model=True)
     points = scene / "sparse/0/points3D.txt"
     points.write_text("".join(points.read_text().splitlines(keepends=True)[:-10]))
     with raises_naming(points, "inconsistent with images.txt", "truncated file?"):
-        contract.read_sparse_model(scene / "sparse/0")
+        contract.read_colmap_model(scene / "sparse/0")
 
     scene = make_tiny_scene(text_model=True)
     cameras = scene / "sparse/0/cameras.txt"
     cameras.write_text(cameras.read_text().replace("PINHOLE 32 24 16 16 16 12", "OPENCV 32 24 16 16 16 12 0.1 0 0 0"))
     with raises_naming(cameras, "camera 1 has model OPENCV", "image_undistorter"):
-        contract.read_sparse_model(scene / "sparse/0")
+        contract.read_colmap_model(scene / "sparse/0")
     cameras.write_text(cameras.read_text().replace("OPENCV 32 24", "OPENCV 32 x24"))
     with raises_naming(scene / "sparse/0", "cannot read the COLMAP txt model"):
-        contract.read_sparse_model(scene / "sparse/0")
+        contract.read_colmap_model(scene / "sparse/0")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -540,8 +555,9 @@ def test_truncated_jpeg_is_detected(tmp_path):
 # ----------------------------------------------------------------------------------------------
 
 
-def _hand_made_reconstruction():
-    """10x10 camera, 3 images; each point's observations have a known label pattern (see test)."""
+def _hand_made_model(folder):
+    """10x10 camera, 3 images; each point's observations have a known label pattern (see test). Written to
+    `folder` and read back."""
     rec = pycolmap.Reconstruction()
     rec.add_camera_with_trivial_rig(pycolmap.Camera(camera_id=1, model="PINHOLE", width=10, height=10,
                                                     params=[10.0, 10.0, 5.0, 5.0]))
@@ -573,11 +589,12 @@ def _hand_made_reconstruction():
     # label map columns: 0 wall, 2 floor, 3 ceiling, 4 (and the rest) other, 9 ignore
     row = np.array([1, 0, 2, 3, 0, 0, 0, 0, 0, 255], np.uint8)
     maps = {f"v{i}": np.tile(row, (10, 1)) for i in (1, 2, 3)}
-    return rec, maps, ids
+    rec.write_binary(str(folder))
+    return contract.read_colmap_model(folder), maps, ids
 
 
-def test_track_vote_known_majority():
-    rec, maps, ids = _hand_made_reconstruction()
+def test_track_vote_known_majority(tmp_path):
+    rec, maps, ids = _hand_made_model(tmp_path)
     result = vote_point_labels(rec, maps)
     index = {int(pid): i for i, pid in enumerate(result.point_ids)}
     expect = {  # name -> (label, votes per class)
@@ -618,7 +635,7 @@ def _true_class(xyz: np.ndarray) -> np.ndarray:
 
 
 def test_track_vote_on_tiny_scene_recovers_true_classes(tiny_scene):
-    rec = contract.read_sparse_model(tiny_scene / "sparse/0")
+    rec = contract.read_colmap_model(tiny_scene / "sparse/0")
     files = contract.list_map_files(tiny_scene / "semantics")
     result = vote_point_labels(rec, lambda stem: contract.read_semantics(files[stem], HW)[0])
     agreement = float(np.mean(result.labels == _true_class(result.xyz)))
@@ -652,6 +669,6 @@ def test_legacy_model_without_rigs_and_frames(make_tiny_scene):
         ext = "txt" if text_model else "bin"
         for name in ("rigs", "frames"):
             (scene / f"sparse/0/{name}.{ext}").unlink()
-        rec = contract.read_sparse_model(scene / "sparse/0")
-        assert rec.num_reg_images() == 4 and rec.num_points3D() > 50
+        model = contract.read_colmap_model(scene / "sparse/0")
+        assert len(model.views) == 4 and len(model.point_ids) > 50
         assert contract.validate_scene(scene).ok

@@ -326,7 +326,7 @@ def test_export_defaults_follow_the_scene_and_are_recorded(tiny_run, tmp_path, c
 def test_sky_rule_reads_the_runs_sfm_and_prior_points(tiny_run, tmp_path):
     """The sky rule's support comes from the run's typed scene metadata: the SfM points in the original frame
     and the depth-prior points (the run's seeds); with --exclude-sky both are used and recorded."""
-    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract.sparse_model import read_colmap_model
     from atlasgs_ns.data.contract import find_sparse_dir
     from atlasgs_ns.export.mesh_export import ExportAtlasGSMesh
     from atlasgs_ns.export.render_views import prior_points_original, sfm_points_original

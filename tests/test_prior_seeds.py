@@ -8,7 +8,7 @@ import numpy as np
 import torch
 import pytest
 
-from atlasgs_ns.data.colmap_model import read_colmap_model
+from atlasgs_ns.data.contract.sparse_model import read_colmap_model
 from atlasgs_ns.data.prior_seeds import cloud_references, depth_prior_seed_points, sfm_references, thin_to_cells
 from scene_factory import CABINET_MAX, CABINET_MIN, ROOM_MAX, ROOM_MIN
 

@@ -15,7 +15,7 @@ from atlasgs_ns.data.contract import SceneDataError, resolve_scene_kind
 from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
 from atlasgs_ns.data.resize import resize_labels
 from atlasgs_ns.data.scene_metadata import SCENE_METADATA_KEY, SceneMetadata, scene_metadata
-from atlasgs_ns.data.tracks import reconstruction_views, vote_point_labels_from_views
+from atlasgs_ns.data.tracks import vote_point_labels_from_views
 
 
 def _scene(outputs) -> SceneMetadata:
@@ -32,7 +32,12 @@ def test_training_split_carries_the_track_vote_of_every_sfm_point(make_tiny_scen
     # downscaled alike
     rec = pycolmap.Reconstruction(str(scene / "sparse/0"))
     files = contract.list_map_files(scene / "semantics")
-    train_views = [(stem, xy / factor, ids) for stem, xy, ids in reconstruction_views(rec) if stem in train.image_stems]
+    train_views = []
+    for image in (rec.images[i] for i in sorted(rec.images)):
+        observed = image.get_observation_points2D()
+        if Path(image.name).stem in train.image_stems:
+            train_views.append((Path(image.name).stem, np.array([p.xy for p in observed]).reshape(-1, 2) / factor,
+                                np.array([p.point3D_id for p in observed], dtype=np.int64)))
 
     def labels(stem):
         full, _ = contract.read_semantics(files[stem], (48, 64))

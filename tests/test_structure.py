@@ -640,7 +640,7 @@ def _write_true_depth(scene: Path) -> None:
     """gt/depth/<stem>.npy: z-depth of the true mesh at the label maps' size, as the generator writes it."""
     import open3d as o3d
 
-    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract.sparse_model import read_colmap_model
     from atlasgs_ns.eval.eval_structure import _sparse_rays
 
     gt = read_mesh(scene / "gt" / "mesh.ply")

@@ -50,14 +50,14 @@ def summary_lines(report: contract.ValidationReport) -> List[str]:
         lines.append(f"  images/          {_files_text(list(inv.images.values()))}, {_sizes_text(inv.image_sizes.values())}")
     if inv.sparse_dir is not None:
         where = f"{inv.sparse_dir.relative_to(inv.root)} ({inv.sparse_format})"
-        rec = report.reconstruction
-        if rec is not None:
-            models = Counter(c.model_name for c in rec.cameras.values())
+        model = report.model
+        if model is not None:
+            models = Counter(c.model_name for c in model.cameras.values())
             model_text = ", ".join(f"{m}" if n == 1 else f"{m} x{n}" for m, n in sorted(models.items()))
             lines.append(
-                f"  sparse model     {where}: {rec.num_cameras()} camera(s) ({model_text}), "
-                f"{rec.num_reg_images()} registered image(s), {rec.num_points3D()} SfM points, "
-                f"{rec.compute_num_observations()} observations"
+                f"  sparse model     {where}: {len(model.cameras)} camera(s) ({model_text}), "
+                f"{len(model.views)} registered image(s), {len(model.point_ids)} SfM points, "
+                f"{model.num_observations} observations"
             )
         else:
             lines.append(f"  sparse model     {where}: invalid (see the errors)")
@@ -79,13 +79,13 @@ def summary_lines(report: contract.ValidationReport) -> List[str]:
 
 
 def track_vote_lines(report: contract.ValidationReport) -> List[str]:
-    inv, rec = report.inventory, report.reconstruction
-    if inv is None or rec is None or contract.SEMANTICS_DIR not in inv.maps:
+    inv, model = report.inventory, report.model
+    if inv is None or model is None or contract.SEMANTICS_DIR not in inv.maps:
         return ["SfM points per class: not computed (needs a readable sparse model and semantics/)"]
     if not report.ok:
         return ["SfM points per class: not computed (fix the problems first)"]
     files = inv.maps[contract.SEMANTICS_DIR]
-    votes = vote_point_labels(rec, lambda stem: contract.read_semantics(files[stem], inv.image_sizes[stem])[0])
+    votes = vote_point_labels(model, lambda stem: contract.read_semantics(files[stem], inv.image_sizes[stem])[0])
     counts = votes.class_counts()
     # What training uses: the pseudo-labels of semantics/ voted over each point's track. This differs from
     # the ground-truth class that atlasgs-make-scene reports, by the labels' errors and ties (unlabelled).

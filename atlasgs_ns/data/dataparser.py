@@ -22,7 +22,7 @@ from nerfstudio.data.scene_box import SceneBox
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from atlasgs_ns.data import contract
-from atlasgs_ns.data.colmap_model import ColmapModel, read_colmap_model
+from atlasgs_ns.data.contract.sparse_model import ColmapModel, read_colmap_model
 from atlasgs_ns.data.resize import resize_labels
 from atlasgs_ns.data.scene_metadata import (
     SCENE_METADATA_KEY, PriorDepthAlignment, PriorFiles, PriorPlanePoints, PriorSeeds, SceneMetadata, SfMPoints,

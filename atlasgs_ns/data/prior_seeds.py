@@ -18,7 +18,7 @@ from typing import List, Optional, Sequence, Tuple
 import numpy as np
 
 from atlasgs_ns.data import contract
-from atlasgs_ns.data.colmap_model import ColmapModel, ColmapView
+from atlasgs_ns.data.contract.sparse_model import ColmapModel, ColmapView
 from atlasgs_ns.data.prior_alignment import JointView, fit_conditioned, refine_jointly, sample_bilinear
 from atlasgs_ns.data.resize import resize_image
 

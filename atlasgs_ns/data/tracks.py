@@ -6,8 +6,8 @@ convention (the top-left pixel's centre is at (0.5, 0.5)), so the pixel holding 
 IGNORE_LABEL and keypoints outside the label map cast no vote. Ties go to the lowest class index
 (`votes` is returned so callers can require a margin). Points without any vote get label -1.
 
-The core (`vote_point_labels_from_views`) works on plain arrays, so it serves both a pycolmap
-Reconstruction (`vote_point_labels`) and models read by other COLMAP parsers.
+The core (`vote_point_labels_from_views`) works on plain arrays, so it serves a whole COLMAP model
+(`vote_point_labels`) and any subset of its views.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from typing import Callable, Dict, Iterable, Mapping, Optional, Tuple, Union
 
 import numpy as np
 
-from atlasgs_ns.data.contract import CLASS_NAMES, IGNORE_LABEL, NUM_CLASSES, SceneDataError
+from atlasgs_ns.data.contract import CLASS_NAMES, IGNORE_LABEL, NUM_CLASSES, ColmapModel, SceneDataError
 
 LabelSource = Union[Mapping[str, np.ndarray], Callable[[str], Optional[np.ndarray]]]
 """Per-image label maps uint8 [H, W] keyed by image stem, or a function stem -> map (None: no labels)."""
@@ -124,31 +124,25 @@ def vote_point_labels_from_views(
     return PointLabels(point_ids=point_ids, xyz=xyz, labels=majority_labels(votes), votes=votes)
 
 
-def reconstruction_views(rec) -> Iterable[View]:
-    """(stem, keypoints xy [M, 2], point3D ids [M]) of the observations of each image of a
-    pycolmap.Reconstruction, in image-id order."""
-    for image_id in sorted(rec.images.keys()):
-        image = rec.images[image_id]
-        observations = image.get_observation_points2D()
-        xy = np.array([p.xy for p in observations], dtype=np.float64).reshape(-1, 2)
-        pids = np.array([p.point3D_id for p in observations], dtype=np.int64).reshape(-1)
-        yield Path(image.name).stem, xy, pids
+def model_views(model: ColmapModel) -> Iterable[View]:
+    """(stem, keypoints xy [M, 2], point3D ids [M]) of each image of a COLMAP model, in image-id order."""
+    for view in model.views:
+        yield Path(view.name).stem, view.keypoints_xy, view.keypoint_point_ids
 
 
 def vote_point_labels(
-    rec,
+    model: ColmapModel,
     label_maps: LabelSource,
     *,
     num_classes: int = NUM_CLASSES,
     ignore_label: int = IGNORE_LABEL,
 ) -> PointLabels:
-    """Majority label of every 3D point of a pycolmap.Reconstruction over its track observations.
+    """Majority label of every 3D point of a COLMAP model over its track observations.
 
     `label_maps` is keyed by image stem (the image name without folder and extension); each map must
-    have its camera's size (H = camera.height, W = camera.width).
+    have its camera's size (H = view.height, W = view.width).
     """
-    sizes = {Path(im.name).stem: (rec.cameras[im.camera_id].height, rec.cameras[im.camera_id].width)
-             for im in rec.images.values()}
+    sizes = {Path(view.name).stem: (view.height, view.width) for view in model.views}
 
     def checked(stem: str) -> Optional[np.ndarray]:
         label_map = _get_labels(label_maps, stem)
@@ -157,7 +151,5 @@ def vote_point_labels(
                                  f"{sizes[stem][0]}x{sizes[stem][1]} (HxW)")
         return label_map
 
-    ids = np.array(sorted(rec.points3D.keys()), dtype=np.int64)
-    xyz = np.array([rec.points3D[int(i)].xyz for i in ids], dtype=np.float64).reshape(-1, 3)
-    return vote_point_labels_from_views(ids, xyz, reconstruction_views(rec), checked,
+    return vote_point_labels_from_views(model.point_ids, model.points_xyz, model_views(model), checked,
                                         num_classes=num_classes, ignore_label=ignore_label)

@@ -63,13 +63,13 @@ def find_sparse_dir(scene: Path) -> Path:
 def load_colmap_cameras(sparse_dir: Path) -> list[PinholeCamera]:
     """One PinholeCamera per registered image of the COLMAP model, sorted by image name.
 
-    Uses the project's COLMAP reader (nerfstudio's parser), so it works where pycolmap is missing.
+    Uses the project's COLMAP reader, which falls back to nerfstudio's parser where pycolmap is missing.
     """
-    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract.sparse_model import read_colmap_model
     from atlasgs_ns.data.contract import SceneDataError
 
     try:
-        model = read_colmap_model(sparse_dir)
+        model = read_colmap_model(sparse_dir, need_points=False)
     except SceneDataError as exc:
         raise EvalInputError(str(exc)) from exc
     return [PinholeCamera(v.K, v.world_to_camera, v.width, v.height) for v in sorted(model.views, key=lambda v: v.name)]

@@ -246,12 +246,12 @@ def seen_faces(scene: Path, gt: TriangleMesh) -> np.ndarray:
     """bool [F]: the faces of the true mesh that some sparse/0 camera sees (ray-cast at the cameras' resolution)."""
     import open3d as o3d
 
-    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract.sparse_model import read_colmap_model
 
     raycast = o3d.t.geometry.RaycastingScene()
     raycast.add_triangles(o3d.core.Tensor(gt.vertices.astype(np.float32)), o3d.core.Tensor(gt.faces.astype(np.uint32)))
     seen = np.zeros(gt.num_faces, dtype=bool)
-    for view in read_colmap_model(find_sparse_dir(scene)).views:
+    for view in read_colmap_model(find_sparse_dir(scene), need_points=False).views:
         ids = raycast.cast_rays(o3d.core.Tensor(_sparse_rays(view, (view.height, view.width))))["primitive_ids"].numpy()
         seen[ids[ids != o3d.t.geometry.RaycastingScene.INVALID_ID].astype(np.int64)] = True
     return seen
@@ -312,14 +312,14 @@ def labels_in_views(mesh: TriangleMesh, scene: Path) -> dict:
     on the same pixels (those the mesh covers)."""
     import open3d as o3d
 
-    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract.sparse_model import read_colmap_model
 
     gt_dir, pseudo_dir = scene / "gt" / "semantics", scene / "semantics"
     for folder in (gt_dir, pseudo_dir):
         if not folder.is_dir():
             raise TruthError(f"{folder}: missing; the label scores in the views need it")
     gt_files, pseudo_files = contract.list_map_files(gt_dir), contract.list_map_files(pseudo_dir)
-    model = read_colmap_model(find_sparse_dir(scene))
+    model = read_colmap_model(find_sparse_dir(scene), need_points=False)
     raycast = o3d.t.geometry.RaycastingScene()
     raycast.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
     face_labels = face_probs(mesh).argmax(1)

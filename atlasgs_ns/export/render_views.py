@@ -62,7 +62,7 @@ def prior_points_original(pipeline, stride: int = 8) -> Optional[np.ndarray]:
     trained with them, else the training views' priors aligned to the SfM points the same way (every
     `stride`-th pixel); None when the scene has no depth priors or none aligns."""
     from atlasgs_ns.data import contract
-    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract.sparse_model import read_colmap_model
     from atlasgs_ns.data.prior_seeds import depth_prior_seed_points
 
     scene = _scene(pipeline)

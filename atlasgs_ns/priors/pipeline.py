@@ -99,7 +99,7 @@ def _batches(stems: Sequence[str], images: Dict[str, Path], batch_size: int) -> 
 def scene_intrinsics(scene: Path, images: Dict[str, Path]) -> Dict[str, np.ndarray]:
     """Pinhole K [3, 3] per image stem from the COLMAP model; images the model does not register get
     the model's camera when it has exactly one (same size), otherwise they are an error."""
-    from atlasgs_ns.data.colmap_model import read_colmap_model
+    from atlasgs_ns.data.contract.sparse_model import read_colmap_model
 
     sparse_dir = contract.find_sparse_dir(scene)
     model = read_colmap_model(sparse_dir)

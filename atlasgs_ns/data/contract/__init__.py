@@ -7,7 +7,7 @@ the problem. The modules, one job each:
   scene_json      scene.json (kind, units, depth-prior kind)
   folders         images and per-image map files keyed by stem; the absent-folder notice
   colmap_binary   bounds-checked walk over COLMAP .bin files (truncation is an error, not a crash)
-  sparse_model    where the COLMAP model is, its format, reading it with every check (pycolmap, lazily)
+  sparse_model    where the COLMAP model is, its format, and the one reader of it with every check
   file_decoding   image and array files: completeness, decoding, sizes and headers
   map_readers     semantic labels, depth and normal priors (the decisions the contract leaves open)
   validation      whole-scene inventory and validation (`scan_scene`, `validate_scene`, `check_scene_files`)
@@ -27,7 +27,8 @@ from atlasgs_ns.data.contract.map_readers import (
 from atlasgs_ns.data.contract.scene_json import SceneMeta, read_scene_json
 from atlasgs_ns.data.contract.scene_kind import SceneKind, resolve_scene_kind
 from atlasgs_ns.data.contract.sparse_model import (
-    SparseModelSummary, check_model_against_images, find_sparse_dir, read_sparse_model, sparse_model_format)
+    ColmapCamera, ColmapModel, ColmapView, check_model_against_images, find_sparse_dir, read_colmap_model,
+    sparse_model_format)
 from atlasgs_ns.data.contract.validation import (
     SceneInventory, ValidationReport, check_scene_files, scan_scene, validate_scene)
 
@@ -39,6 +40,7 @@ __all__ = [
     "SceneDataError", "SceneDataWarning", "image_size", "peek_map_hw", "read_image", "list_images", "list_map_files",
     "missing_folder_message", "warn_missing_folder", "MAP_READERS", "check_map_header", "encode_normal_png",
     "read_depth_prior", "read_normal_prior", "read_semantics", "SceneMeta", "read_scene_json", "SceneKind",
-    "resolve_scene_kind", "SparseModelSummary", "check_model_against_images", "find_sparse_dir", "read_sparse_model",
-    "sparse_model_format", "SceneInventory", "ValidationReport", "check_scene_files", "scan_scene", "validate_scene",
+    "resolve_scene_kind", "ColmapCamera", "ColmapModel", "ColmapView", "check_model_against_images",
+    "find_sparse_dir", "read_colmap_model", "sparse_model_format", "SceneInventory", "ValidationReport",
+    "check_scene_files", "scan_scene", "validate_scene",
 ]

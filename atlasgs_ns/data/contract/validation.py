@@ -17,7 +17,7 @@ from atlasgs_ns.data.contract.folders import _list_stems, list_images, missing_f
 from atlasgs_ns.data.contract.map_readers import MAP_READERS, check_map_header
 from atlasgs_ns.data.contract.scene_json import SceneMeta, read_scene_json
 from atlasgs_ns.data.contract.sparse_model import (
-    check_model_against_images, find_sparse_dir, read_sparse_model, sparse_model_format)
+    ColmapModel, check_model_against_images, find_sparse_dir, read_colmap_model, sparse_model_format)
 
 
 @dataclass
@@ -51,8 +51,8 @@ class SceneInventory:
 class ValidationReport:
     scene: Path
     inventory: Optional[SceneInventory]
-    reconstruction: object = None
-    """pycolmap.Reconstruction when the model could be read."""
+    model: Optional[ColmapModel] = None
+    """The COLMAP model when it could be read."""
     problems: List[SceneDataError] = field(default_factory=list)
     warnings: List[str] = field(default_factory=list)
 
@@ -171,11 +171,11 @@ def validate_scene(scene: Path, decode: bool = True, skip_folders: Sequence[str]
     if inventory is None:
         return report
     if inventory.sparse_dir is not None:
-        rec = _attempt(problems, read_sparse_model, inventory.sparse_dir)
-        if rec is not None:
-            report.reconstruction = rec
-            problems += check_model_against_images(rec, inventory.sparse_dir, inventory.images, inventory.image_sizes)
-            registered = {Path(im.name).stem for im in rec.images.values()}
+        model = _attempt(problems, read_colmap_model, inventory.sparse_dir)
+        if model is not None:
+            report.model = model
+            problems += check_model_against_images(model, inventory.sparse_dir, inventory.images, inventory.image_sizes)
+            registered = {Path(view.name).stem for view in model.views}
             unregistered = sorted(set(inventory.images) - registered)
             if unregistered:
                 notes.append(f"{scene / IMAGES_DIR}: {len(unregistered)} image(s) are not in the sparse model and "
