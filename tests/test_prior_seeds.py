@@ -176,3 +176,37 @@ def test_dataparser_aligns_each_training_prior_to_the_normalised_depth(make_tiny
         true = outputs.dataparser_scale * z[ok]
         assert np.median(np.abs(predicted - true) / true) < 0.02
     assert parser.get_dataparser_outputs("test").metadata["atlasgs_scene"].prior_alignment is None
+
+
+@pytest.mark.parametrize("kind", ["depth", "disparity"])
+def test_export_prior_points_reuse_the_dataparsers_alignments(make_tiny_scene, kind):
+    """The exporter's prior points back-project the dataparser's alignments (converted back to the metric frame)
+    instead of fitting them again: the same alignments and the same points as the refit, and a view the
+    dataparser could not use gives none."""
+    from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
+    from atlasgs_ns.data.prior_seeds import aligned_prior_points
+    from atlasgs_ns.export.render_views import metric_prior_alignments
+    from atlasgs_ns.export.scene_defaults import input_scene_box
+
+    scene = make_tiny_scene(n_images=4, hw=(48, 64), depth_kind=kind)
+    outputs = AtlasGSDataParserConfig(data=scene, eval_mode="all").setup().get_dataparser_outputs("train")
+    meta = outputs.metadata["atlasgs_scene"]
+    assert abs(float(meta.dataparser_scale) - 1.0) > 0.05  # the unit conversion is exercised
+    model = read_colmap_model(scene / "sparse" / "0")
+    views = sorted(model.views, key=lambda v: v.name)
+    refit, _, fitted = depth_prior_seed_points(model, views, meta.priors.depth, None, kind, 4)
+    reused = metric_prior_alignments(meta)
+    for mine, theirs in zip(reused, fitted):
+        assert mine.scale == pytest.approx(theirs.scale, rel=1e-3) and mine.shift == pytest.approx(
+            theirs.shift, rel=1e-3, abs=1e-4)
+    xyz = aligned_prior_points(views, meta.priors.depth, reused, kind, 4)
+    assert abs(len(xyz) - len(refit)) <= 0.02 * len(refit) and len(xyz) > 100
+    assert np.median(_distance_to_scene(xyz)) < 0.01
+    centres = np.stack([np.linalg.inv(v.world_to_camera)[:3, 3] for v in views])
+    box_refit = input_scene_box(model.points_xyz, refit, centres)
+    box_reused = input_scene_box(model.points_xyz, xyz, centres)
+    assert np.allclose(box_refit.lo, box_reused.lo, atol=2e-3) and np.allclose(box_refit.hi, box_reused.hi, atol=2e-3)
+    meta.prior_alignment.usable[1] = False
+    assert metric_prior_alignments(meta)[1] is None
+    fewer = aligned_prior_points(views, meta.priors.depth, metric_prior_alignments(meta), kind, 4)
+    assert len(fewer) < len(xyz)

@@ -214,6 +214,17 @@ def view_seeds(prior_and_valid: Tuple[np.ndarray, np.ndarray], alignment: PriorA
     return xyz, rgb[pixels[:, 0], pixels[:, 1]]
 
 
+def aligned_prior_points(views: Sequence[ColmapView], prior_files: Sequence[Path],
+                         alignments: Sequence[Optional[PriorAlignment]], prior_kind: str,
+                         stride: int) -> np.ndarray:
+    """xyz [N,3] in the COLMAP frame: view_seeds of each view with an alignment (None: skipped), without colours.
+    Back-projects alignments computed before (the dataparser's) instead of fitting them again."""
+    parts = [view_seeds(contract.read_depth_prior(path, (view.height, view.width)), alignment, view, None,
+                        prior_kind, stride)[0]
+             for view, path, alignment in zip(views, prior_files, alignments) if alignment is not None]
+    return np.concatenate(parts) if parts else np.zeros((0, 3))
+
+
 def labelled_prior_points(views: Sequence[ColmapView], prior_files: Sequence[Path], semantics_files: Sequence[Path],
                           alignments: Sequence[Optional[PriorAlignment]], prior_kind: str, stride: int,
                           max_relative_error: float, classes: Sequence[int]) -> Tuple[np.ndarray, np.ndarray]:

@@ -59,11 +59,12 @@ def sfm_points_original(pipeline) -> Optional[np.ndarray]:
 
 def prior_points_original(pipeline, stride: int = 8) -> Optional[np.ndarray]:
     """float [N, 3] the surface the depth priors see, original frame: the run's depth-prior seeds when it was
-    trained with them, else the training views' priors aligned to the SfM points the same way (every
-    `stride`-th pixel); None when the scene has no depth priors or none aligns."""
+    trained with them, else every `stride`-th pixel of the training views' priors back-projected with the
+    dataparser's alignments (fitted once at load; fitted again here only where the metadata has none); None
+    when the scene has no depth priors or none aligns."""
     from atlasgs_ns.data import contract
     from atlasgs_ns.data.contract.sparse_model import read_colmap_model
-    from atlasgs_ns.data.prior_seeds import depth_prior_seed_points
+    from atlasgs_ns.data.prior_seeds import aligned_prior_points, depth_prior_seed_points
 
     scene = _scene(pipeline)
     if scene is None:
@@ -75,10 +76,30 @@ def prior_points_original(pipeline, stride: int = 8) -> Optional[np.ndarray]:
     model = read_colmap_model(contract.find_sparse_dir(scene.scene_dir))
     by_stem = {Path(v.name).stem: v for v in model.views}
     views = [by_stem[stem] for stem in scene.image_stems]
-    xyz, _, _ = depth_prior_seed_points(model, views, scene.priors.depth,
-                                        pipeline.datamanager.train_dataparser_outputs.image_filenames,
-                                        scene.depth_prior_kind, stride)
+    alignments = metric_prior_alignments(scene)
+    if alignments is not None:
+        xyz = aligned_prior_points(views, scene.priors.depth, alignments, scene.depth_prior_kind, stride)
+    else:
+        xyz, _, _ = depth_prior_seed_points(model, views, scene.priors.depth,
+                                            pipeline.datamanager.train_dataparser_outputs.image_filenames,
+                                            scene.depth_prior_kind, stride)
     return xyz if len(xyz) else None
+
+
+def metric_prior_alignments(scene) -> Optional[list]:
+    """Per training view, the dataparser's prior alignment back in the metric frame (a PriorAlignment; None where
+    it was not usable), or None when the metadata holds no alignment of every view."""
+    from atlasgs_ns.data.prior_seeds import PriorAlignment
+
+    alignment = scene.prior_alignment
+    if alignment is None or len(alignment.usable) != len(scene.image_stems):
+        return None
+    # the dataparser stores a * unit, b * unit with unit = scale (depth priors) or 1 / scale (disparity priors)
+    scale = float(scene.dataparser_scale)
+    unit = scale if scene.depth_prior_kind == "depth" else 1.0 / scale
+    values = alignment.scale_shift.double().cpu().numpy() / unit
+    return [PriorAlignment(float(a), float(b), 0, 0.0) if bool(ok) else None
+            for (a, b), ok in zip(values, alignment.usable.tolist())]
 
 
 def intrinsics(camera: Cameras) -> np.ndarray:
