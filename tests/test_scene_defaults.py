@@ -162,3 +162,23 @@ def test_sky_surfels_inside_the_box_are_dropped_by_the_surface_support_rule():
     assert np.all(kept.depth[:60] == 0) and np.all(kept.depth[60:] == 12.0)
     with pytest.raises(ValueError, match="support radius must be positive"):
         exclude_unsupported(frame, cKDTree(facade), 0.0)
+
+
+def test_backproject_every_is_the_strided_full_backprojection():
+    """DepthFrame.backproject(t, every) back-projects only the pixels robust_depth_box keeps: the same points as
+    backproject(t)[::every] (invalid and beyond-truncation pixels skipped first)."""
+    from atlasgs_ns.fusion.frames import DepthFrame
+
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.5, 6.0, (30, 40)).astype(np.float32)
+    depth[rng.random((30, 40)) < 0.3] = 0.0
+    depth[0, :5] = np.nan
+    rotation = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    viewmat = np.eye(4)
+    viewmat[:3, :3], viewmat[:3, 3] = rotation * np.sign(np.linalg.det(rotation)), [0.3, -1.0, 2.0]
+    frame = DepthFrame(depth=depth, K=np.array([[30.0, 0, 20], [0, 30.0, 15], [0, 0, 1]]), viewmat=viewmat)
+    for every in (1, 3, 16):
+        assert np.array_equal(frame.backproject(5.0, every), frame.backproject(5.0)[::every])
+    assert len(frame.backproject(5.0, 16)) == -(-len(frame.backproject(5.0)) // 16)
+    with pytest.raises(ValueError):
+        frame.backproject(5.0, 0)

@@ -73,10 +73,14 @@ class DepthFrame:
         R, t = self.viewmat[:3, :3], self.viewmat[:3, 3]
         return -R.T @ t
 
-    def backproject(self, depth_trunc: float) -> np.ndarray:
-        """float [N, 3] world points of the valid pixels (through pixel centres)."""
+    def backproject(self, depth_trunc: float, every: int = 1) -> np.ndarray:
+        """float [N, 3] world points of every `every`-th valid pixel in row-major order (through pixel centres):
+        the same points as backproject(depth_trunc)[::every], without back-projecting the others."""
+        if every < 1:
+            raise ValueError(f"every must be >= 1, got {every}")
         d = self.clean_depth(depth_trunc)
         rows, cols = np.nonzero(d > 0)
+        rows, cols = rows[::every], cols[::every]
         z = d[rows, cols].astype(np.float64)
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         x = (cols + 0.5 - cx) / fx * z

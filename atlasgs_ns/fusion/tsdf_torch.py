@@ -62,7 +62,7 @@ def robust_depth_box(
     """Box of the back-projected depth between the `percentile` and 100 - `percentile` per axis, grown by
     `margin`: what the views see, without the few far floaters that would add blocks (and faces) far from the scene.
     Every `every`-th valid pixel is used. None without valid depth."""
-    samples = [pts[::every] for pts in (frame.backproject(depth_trunc) for frame in frames) if len(pts)]
+    samples = [pts for pts in (frame.backproject(depth_trunc, every) for frame in frames) if len(pts)]
     if not samples:
         return None
     pts = np.concatenate(samples, 0)
