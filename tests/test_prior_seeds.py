@@ -210,3 +210,46 @@ def test_export_prior_points_reuse_the_dataparsers_alignments(make_tiny_scene, k
     assert metric_prior_alignments(meta)[1] is None
     fewer = aligned_prior_points(views, meta.priors.depth, metric_prior_alignments(meta), kind, 4)
     assert len(fewer) < len(xyz)
+
+
+@pytest.mark.parametrize("stride", [0, 4])
+def test_the_alignment_cache_is_read_back_only_for_the_same_inputs(make_tiny_scene, tmp_path, monkeypatch, stride):
+    """prior_alignment_cache: the first load aligns and writes the file, a second load reads the same alignment,
+    seeds and plane points without aligning; other settings or a changed prior file align again."""
+    import os
+
+    from atlasgs_ns.data.dataparser import AtlasGSDataParser, AtlasGSDataParserConfig
+
+    scene = make_tiny_scene(n_images=4, hw=(48, 64))
+    cache = tmp_path / "run" / "prior_alignment.pt"
+    cache.parent.mkdir()
+
+    def load(**kwargs):
+        config = AtlasGSDataParserConfig(data=scene, eval_mode="all", depth_seed_stride=stride,
+                                         prior_alignment_cache=cache, **kwargs)
+        return config.setup().get_dataparser_outputs("train").metadata["atlasgs_scene"]
+
+    first = load()
+    assert cache.is_file()
+    calls = []
+    original = AtlasGSDataParser._align_depth_priors
+    monkeypatch.setattr(AtlasGSDataParser, "_align_depth_priors",
+                        lambda self, *a: calls.append(1) or original(self, *a))
+    second = load()
+    assert calls == []
+    assert torch.equal(first.prior_alignment.scale_shift, second.prior_alignment.scale_shift)
+    assert torch.equal(first.prior_alignment.usable, second.prior_alignment.usable)
+    assert torch.equal(first.prior_plane_points.xyz, second.prior_plane_points.xyz)
+    assert (first.prior_seeds is None) == (second.prior_seeds is None) == (stride == 0)
+    if stride:
+        assert torch.equal(first.prior_seeds.xyz, second.prior_seeds.xyz)
+        assert torch.equal(first.prior_seeds.rgb, second.prior_seeds.rgb)
+    load(depth_seed_max_error=0.05)
+    assert calls == [1]
+    prior = first.priors.depth[0]
+    stat = prior.stat()
+    os.utime(prior, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))
+    load(depth_seed_max_error=0.05)
+    assert calls == [1, 1]
+    load(depth_seed_max_error=0.05)
+    assert calls == [1, 1]

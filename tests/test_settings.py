@@ -251,3 +251,24 @@ def test_learning_rate_decay_follows_the_run_unless_given():
                             "--lr-decay-steps", "40000")) == {40000}
     with pytest.raises(SystemExit):
         _cli("atlasgs", "--data", "SCENE", "--lr-decay-steps", "0")
+
+
+def test_saving_a_run_config_puts_the_prior_alignment_cache_beside_it(tiny_scene, tmp_path):
+    """ns-train's save_config points the dataparser's prior_alignment_cache at the run folder, so the config.yml
+    that ns-export loads names the file training wrote; a path set by the user is kept."""
+    import yaml
+
+    config = build_trainer_config("atlasgs", "indoor")
+    config.data = config.pipeline.datamanager.data = config.pipeline.datamanager.dataparser.data = tiny_scene
+    config.output_dir, config.experiment_name, config.timestamp = tmp_path, "scene", "run"
+    config.save_config()
+    expected = config.get_base_dir() / "prior_alignment.pt"
+    assert config.pipeline.datamanager.dataparser.prior_alignment_cache == expected
+    saved = yaml.load((config.get_base_dir() / "config.yml").read_text(), Loader=yaml.Loader)
+    assert saved.pipeline.datamanager.dataparser.prior_alignment_cache == expected
+    mine = build_trainer_config("atlasgs", "indoor")
+    mine.data = mine.pipeline.datamanager.data = mine.pipeline.datamanager.dataparser.data = tiny_scene
+    mine.output_dir, mine.experiment_name, mine.timestamp = tmp_path, "scene", "other"
+    mine.pipeline.datamanager.dataparser.prior_alignment_cache = tmp_path / "mine.pt"
+    mine.save_config()
+    assert mine.pipeline.datamanager.dataparser.prior_alignment_cache == tmp_path / "mine.pt"

@@ -64,6 +64,10 @@ class AtlasGSDataParserConfig(DataParserConfig):
     depth_seed_max_error: float = 0.1
     """Skip an image whose aligned prior misses its own SfM depths by more than this (median, relative): it
     gives no seeds, and the depth loss fits its scale and shift to the render instead."""
+    prior_alignment_cache: Optional[Path] = None
+    """File (data/alignment_cache.py) holding the training split's prior alignment, seeds and plane points: read
+    when made from the same inputs, else computed and written. ns-train sets it beside the run's config.yml, so
+    the run's later loads (ns-export) skip the joint alignment. None: always computed."""
 
 
 def skip_folders(config: AtlasGSDataParserConfig) -> List[str]:
@@ -150,8 +154,8 @@ class AtlasGSDataParser(DataParser):
         observations = _observations(model, views, indices, factor)
         seeds = alignment = plane_points = None
         if split == "train" and priors.depth is not None:
-            alignment, seeds, plane_points = self._align_depth_priors(model, chosen, priors, images_on_disk, stems, meta,
-                                                                      transform, scale)
+            alignment, seeds, plane_points = self._cached_alignment(model, chosen, priors, images_on_disk, stems, meta,
+                                                                    transform, scale)
         elif split == "train" and self.config.depth_seed_stride > 0:
             raise contract.SceneDataError(
                 f"{Path(self.config.data) / contract.DEPTH_DIR}: depth_seed_stride > 0 needs the depth priors"
@@ -184,6 +188,34 @@ class AtlasGSDataParser(DataParser):
             dataparser_transform=transform,
             dataparser_scale=scale,
         )
+
+    def _cached_alignment(self, model: ColmapModel, views, priors: PriorFiles, images_on_disk, stems, meta,
+                          transform: torch.Tensor, scale: float
+                          ) -> Tuple[PriorDepthAlignment, Optional[PriorSeeds], Optional[PriorPlanePoints]]:
+        """_align_depth_priors, read from / written to `prior_alignment_cache` when one is set."""
+        from atlasgs_ns.data.alignment_cache import cache_key, load_aligned, save_aligned
+
+        path = self.config.prior_alignment_cache
+        if path is None:
+            return self._align_depth_priors(model, views, priors, images_on_disk, stems, meta, transform, scale)
+        settings = {"depth_seed_stride": self.config.depth_seed_stride, "depth_seed_cell_m": self.config.depth_seed_cell_m,
+                    "depth_seed_max_error": self.config.depth_seed_max_error, "depth_prior": meta.depth_prior,
+                    "downscale_factor": int(self.config.downscale_factor), "semantics": priors.semantics is not None,
+                    "reference_stride": ALIGNMENT_REFERENCE_STRIDE}
+        files = (list(priors.depth) + list(priors.semantics or [])
+                 + ([images_on_disk[s] for s in stems] if self.config.depth_seed_stride > 0 else [])
+                 + sorted(f for f in contract.find_sparse_dir(Path(self.config.data)).iterdir() if f.is_file()))
+        key = cache_key(stems, files, settings, transform, scale)
+        cached = load_aligned(path, key)
+        if cached is not None:
+            CONSOLE.print(f"depth-prior alignment read from {path}")
+            return cached
+        aligned = self._align_depth_priors(model, views, priors, images_on_disk, stems, meta, transform, scale)
+        try:
+            save_aligned(path, key, aligned)
+        except OSError as error:  # a read-only run folder: the alignment is only recomputed next time
+            CONSOLE.print(f"[yellow]could not write the depth-prior alignment cache {path}: {error}")
+        return aligned
 
     def _align_depth_priors(self, model: ColmapModel, views, priors: PriorFiles, images_on_disk, stems, meta,
                             transform: torch.Tensor, scale: float

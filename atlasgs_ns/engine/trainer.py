@@ -117,8 +117,16 @@ class AtlasGSTrainerConfig(TrainerConfig):
         super().print_to_terminal()
 
     def save_config(self) -> None:
+        """nerfstudio's save_config after the scene check, with the atlasgs-data parser's prior alignment cached
+        beside config.yml (data/alignment_cache.py: the run's later loads skip the joint alignment)."""
+        from atlasgs_ns.data.alignment_cache import CACHE_NAME
+        from atlasgs_ns.data.dataparser import AtlasGSDataParserConfig
+
         if id(self) not in _CHECKED_CONFIGS:
             self.check_scene()
+        parser = getattr(getattr(self.pipeline, "datamanager", None), "dataparser", None)
+        if isinstance(parser, AtlasGSDataParserConfig) and parser.prior_alignment_cache is None:
+            parser.prior_alignment_cache = self.get_base_dir() / CACHE_NAME
         super().save_config()
 
 
