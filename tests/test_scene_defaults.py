@@ -182,3 +182,23 @@ def test_backproject_every_is_the_strided_full_backprojection():
     assert len(frame.backproject(5.0, 16)) == -(-len(frame.backproject(5.0)) // 16)
     with pytest.raises(ValueError):
         frame.backproject(5.0, 0)
+
+
+def test_exclude_points_rejects_the_backprojected_points_of_the_valid_pixels():
+    """exclude_points hands `reject` the frame's backproject(inf) points, in np.nonzero's pixel order, and zeroes
+    exactly the pixels it rejects."""
+    from atlasgs_ns.export.scene_defaults import SceneBox, exclude_outside_box
+    from atlasgs_ns.fusion.frames import DepthFrame
+
+    rng = np.random.default_rng(1)
+    depth = rng.uniform(0.5, 6.0, (20, 30)).astype(np.float32)
+    depth[rng.random((20, 30)) < 0.2] = 0.0
+    frame = DepthFrame(depth=depth, K=np.array([[25.0, 0, 15], [0, 25.0, 10], [0, 0, 1]]), viewmat=np.eye(4))
+    box = SceneBox(np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 4.0]))
+    kept, removed = exclude_outside_box(frame, box)
+    points = frame.backproject(np.inf)
+    outside = ~box.contains(points)
+    rows, cols = np.nonzero(frame.clean_depth(np.inf) > 0)
+    expected = frame.clean_depth(np.inf)
+    expected[rows[outside], cols[outside]] = 0.0
+    assert removed == int(outside.sum()) > 0 and np.array_equal(kept.depth, expected)

@@ -98,7 +98,7 @@ def exclude_points(frame: DepthFrame, reject: Callable[[np.ndarray], np.ndarray]
     and how many pixels that removed."""
     depth = frame.clean_depth(np.inf)
     rows, cols = np.nonzero(depth > 0)
-    bad = np.asarray(reject(frame.backproject(np.inf)), dtype=bool)  # same pixel order as np.nonzero
+    bad = np.asarray(reject(frame.pixel_points(rows, cols, depth[rows, cols])), dtype=bool)
     depth[rows[bad], cols[bad]] = 0.0
     return replace(frame, depth=depth), int(bad.sum())
 

@@ -81,7 +81,11 @@ class DepthFrame:
         d = self.clean_depth(depth_trunc)
         rows, cols = np.nonzero(d > 0)
         rows, cols = rows[::every], cols[::every]
-        z = d[rows, cols].astype(np.float64)
+        return self.pixel_points(rows, cols, d[rows, cols])
+
+    def pixel_points(self, rows: np.ndarray, cols: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """float [N, 3] world points of pixels (rows [N], cols [N]) at z-depths z [N], through pixel centres."""
+        z = np.asarray(z).astype(np.float64)
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         x = (cols + 0.5 - cx) / fx * z
         y = (rows + 0.5 - cy) / fy * z
