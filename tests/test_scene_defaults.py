@@ -202,3 +202,24 @@ def test_exclude_points_rejects_the_backprojected_points_of_the_valid_pixels():
     expected = frame.clean_depth(np.inf)
     expected[rows[outside], cols[outside]] = 0.0
     assert removed == int(outside.sum()) > 0 and np.array_equal(kept.depth, expected)
+
+
+def test_the_voxel_default_and_the_crop_box_share_one_depth_box(monkeypatch):
+    """memoised_depth_box computes robust_depth_box once per depth_trunc; resolve_fusion_settings takes it, so the
+    exporter's crop box reuses the box the voxel default needed, with the same values."""
+    import atlasgs_ns.export.mesh_export as mesh_export
+    from atlasgs_ns.fusion.tsdf_torch import robust_depth_box
+
+    rng = np.random.default_rng(2)
+    frames = [DepthFrame(depth=rng.uniform(1.0, 3.0, (12, 16)).astype(np.float32),
+                         K=np.array([[10.0, 0, 8], [0, 10.0, 6], [0, 0, 1]]), viewmat=np.eye(4)) for _ in range(3)]
+    calls = []
+    monkeypatch.setattr(mesh_export, "robust_depth_box", lambda *a: calls.append(a[1]) or robust_depth_box(*a))
+    box = mesh_export.memoised_depth_box(frames)
+    settings = resolve_fusion_settings(frames, None, None, box)
+    trunc = settings["depth_trunc"][0]
+    lo, hi = box(trunc)
+    assert calls == [trunc]
+    expected = robust_depth_box(frames, trunc, 0.0)
+    assert np.array_equal(lo, expected[0]) and np.array_equal(hi, expected[1])
+    assert resolve_fusion_settings(frames, None, None) == settings

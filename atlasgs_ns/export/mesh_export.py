@@ -7,7 +7,7 @@ import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Literal, Optional, Tuple
+from typing import Callable, Dict, List, Literal, Optional, Tuple
 
 import numpy as np
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -198,13 +198,14 @@ class ExportAtlasGSMesh:
                 pipeline, frames, outside_box=self.exclude_background,
                 unsupported=self.exclude_sky if self.exclude_sky is not None else kind == "urban",
                 radius=self.sky_radius)
-        settings = resolve_fusion_settings(frames, self.voxel_size, self.depth_trunc)
+        depth_box = memoised_depth_box(frames)
+        settings = resolve_fusion_settings(frames, self.voxel_size, self.depth_trunc, depth_box)
         for name, (value, source) in settings.items():
             CONSOLE.print(f"{name}: {value:.4g} ({source})")
         depth_trunc, voxel_size = settings["depth_trunc"][0], settings["voxel_size"][0]
         crop = None if self.crop_box is None else (tuple(self.crop_box[:3]), tuple(self.crop_box[3:]))
         if crop is None and (self.scene_box_margin is None or self.scene_box_margin >= 0):
-            box = robust_depth_box(frames, depth_trunc, 0.0)
+            box = depth_box(depth_trunc)
             if box is not None:
                 side = float(np.max(box[1] - box[0]))
                 margin, source = ((self.scene_box_margin, "--scene-box-margin") if self.scene_box_margin is not None
@@ -324,11 +325,25 @@ def check_positive(**options: Optional[float]) -> None:
             raise ExportSettingsError(f"--{name.replace('_', '-')} must be positive, got {value}")
 
 
-def resolve_fusion_settings(frames: List[DepthFrame], voxel_size: Optional[float],
-                            depth_trunc: Optional[float]) -> Dict[str, Tuple[float, str]]:
+def memoised_depth_box(frames: List[DepthFrame]) -> Callable[[float], Optional[Tuple[np.ndarray, np.ndarray]]]:
+    """depth_trunc -> robust_depth_box(frames, depth_trunc, 0.0), computed once per value: the voxel default and
+    the crop box both need the box of the same frames."""
+    boxes: Dict[float, Optional[Tuple[np.ndarray, np.ndarray]]] = {}
+
+    def box(depth_trunc: float):
+        if depth_trunc not in boxes:
+            boxes[depth_trunc] = robust_depth_box(frames, depth_trunc, 0.0)
+        return boxes[depth_trunc]
+
+    return box
+
+
+def resolve_fusion_settings(frames: List[DepthFrame], voxel_size: Optional[float], depth_trunc: Optional[float],
+                            depth_box: Optional[Callable] = None) -> Dict[str, Tuple[float, str]]:
     """{"depth_trunc": (value, source), "voxel_size": (value, source)}: explicit values win, else the
     scene-following defaults of atlasgs_ns.export.scene_defaults. Raises ExportSettingsError for non-positive
-    values or frames without valid depth."""
+    values or frames without valid depth. depth_box: depth_trunc -> the rendered depth's box (default
+    robust_depth_box of the frames, without margin)."""
     check_positive(voxel_size=voxel_size, depth_trunc=depth_trunc)
     if not any((f.clean_depth(np.inf) > 0).any() for f in frames):
         raise ExportSettingsError("no rendered pixel has a valid depth (accumulation below --min-accumulation "
@@ -340,7 +355,7 @@ def resolve_fusion_settings(frames: List[DepthFrame], voxel_size: Optional[float
     if voxel_size is not None:
         voxel = (float(voxel_size), "--voxel-size")
     else:
-        extent = robust_depth_box(frames, trunc[0], 0.0)
+        extent = (depth_box or memoised_depth_box(frames))(trunc[0])
         if extent is None:
             raise ExportSettingsError(f"no rendered depth is within --depth-trunc {trunc[0]}: nothing to fuse")
         side = float(np.max(extent[1] - extent[0]))
