@@ -85,17 +85,15 @@ def sfm_references(view: ColmapView, points_xyz: np.ndarray, row_of_id: dict) ->
 
 FRONT_LAYER = 0.2
 """cloud_references: the points of a block within this fraction of its nearest point's depth form its front
-surface (the views' seeds of one surface scatter by a few per cent of the depth; a surface behind lies further).
-Small scene, ceiling of the views aligned to the cloud: -3.0 cm at 0.05, -1.7 at 0.1, -1.4 at 0.2 and 0.3."""
+surface (the views' seeds of one surface scatter by a few per cent of the depth; a surface behind lies further)."""
 
 
 def cloud_references(view: ColmapView, cloud: np.ndarray, cell: int = 8,
                      front_layer: float = FRONT_LAYER) -> Tuple[np.ndarray, np.ndarray]:
     """(xy [M,2], z [M]) of each `cell`-pixel block of the view that `cloud` reaches: the median-depth point of
     the block's front surface (the points within `front_layer` x depth of its nearest one), so surfaces hidden
-    behind it drop out (a coarse z-buffer). The nearest point itself would be biased towards the camera by the
-    seeds' scatter: on the small scene the ceiling seeds of the 11 views aligned that way came out 3.4 cm low
-    (1.4 cm with the front surface's median), against 0.4 cm for the 21 views aligned to their own SfM points."""
+    behind it drop out (a coarse z-buffer). The median, not the nearest point, because the nearest one is biased
+    towards the camera by the seeds' scatter."""
     cam = cloud @ view.world_to_camera[:3, :3].T + view.world_to_camera[:3, 3]
     cam = cam[cam[:, 2] > 1e-6]
     pix = cam @ view.K.T
@@ -247,9 +245,8 @@ def labelled_prior_points(views: Sequence[ColmapView], prior_files: Sequence[Pat
 
 
 def thin_to_cells(xyz: np.ndarray, rgb: np.ndarray, cell: float) -> Tuple[np.ndarray, np.ndarray]:
-    """One point per occupied cube of side `cell`: the mean position and colour of the points in it.
-    (Small scene: the same median distance to the true surface as keeping the first point, 5.3 cm, and a
-    slightly shorter tail, 16.4 against 17.5 cm at the 90th percentile: the views' errors are correlated.)"""
+    """One point per occupied cube of side `cell`: the mean position and colour of the points in it (one anchor
+    seed per cell, whatever the number of views that saw it)."""
     if cell <= 0:
         raise ValueError(f"cell size must be positive, got {cell}")
     if len(xyz) == 0:

@@ -80,7 +80,7 @@ class ExportAtlasGSMesh:
     box, where neither input puts a surface. Default: on for urban scenes (scene.json "kind"), off indoors."""
     sky_radius: Optional[float] = None
     """Distance (scene units) from the SfM and depth-prior points beyond which --exclude-sky drops a pixel.
-    Default: one support cell (largest side of the SfM box / 64; 0.64 m on urban-small: BENCHMARKS.md, "City blocks")."""
+    Default: one support cell (largest side of the SfM box / 64)."""
     depth_output: Literal["auto", "depth", "depth_median"] = "auto"
     """Which rendered depth to fuse: 'auto' takes the median depth where the model renders one (atlasgs;
     less pulled towards faint surfels in front than the blended depth) and 'depth' otherwise (splatfacto)."""

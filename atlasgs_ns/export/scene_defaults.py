@@ -3,20 +3,18 @@
 From the rendered training views (metric DepthFrames) and the scene's SfM points:
 - the scene box: SfM points and aligned depth-prior points (0.5-99.5th percentile per axis) and camera
   centres, grown by max(0.5, 5 % of its largest side) per side. The priors are needed: a bare ceiling may get
-  2 SfM points, and a box of those alone ended 0.7 m under a 2.95 m ceiling (36 % of the pixels dropped);
+  two SfM points, and a box of those alone ends under the ceiling;
 - background exclusion: pixels whose rendered point falls outside that box are not fused (far floaters);
 - sky exclusion (urban scenes): pixels whose rendered point is farther than one support cell (largest box
-  side / 64, 0.64 m on urban-small) from every SfM point and aligned depth-prior point are not fused. The
+  side / 64) from every SfM point and aligned depth-prior point are not fused. The
   model paints the sky with surfels 10-20 m away, inside the box; neither SfM nor the priors put surface there;
 - crop box: the rendered depth points (0.5-99.5th percentile per axis), grown by max(0.5, 10 % of its
   largest side) per side. The percentiles trim the far ends of the outermost buildings of a city block,
-  which few pixels see (on urban-small a fixed 0.5 m cut 117 of its 1191 m^2 of facade); the margin gives
+  which few pixels see (a fixed 0.5 m margin cuts their facades); the margin gives
   them back at any scale while floaters far outside still stay out;
 - depth truncation: the 99.9th percentile of the remaining rendered depth, plus 10 %;
 - voxel size: the largest side of the scene box / 1024, never below 1 cm: a room stays at 1 cm, a city block
-  gets a few cm. A finer voxel where the pixels resolve more (half a pixel's footprint at the median rendered
-  depth, the rule before) gave urban-full's 640x480 views 1.2 cm, six times the voxels of 1024 across, and the
-  export's plane fits, whose time grows with the mesh's faces, did not finish within 5 minutes.
+  gets a few cm, so the mesh stays a few million faces at any image resolution.
 """
 
 from __future__ import annotations

@@ -5,8 +5,7 @@ random, each standing for its area times the sampling ratio), so that the fits c
 surface however finely it was fused. The (sampled) faces are then pooled into cells (`pool_faces`): per cell and class the area-weighted centroid and the
 area, with the cell's normal estimated from the neighbouring cells (PCA over a KD-tree neighbourhood), so that a fit
 sees the surface at the scale of a few voxels rather than single TSDF triangles, whose normals scatter on a
-rough surface (the crumpled cut-corner wall of a 600-step small-scene run: about a third of its area within
-30 deg of the wall's normal). Cells stand for their centroids, weighted by area. Wall segments come
+rough surface. Cells stand for their centroids, weighted by area. Wall segments come
 from repeated robust plane fits (`atlanta.ransac.fit_plane_ransac`: RANSAC plus a least-squares refit) on the near-vertical wall faces; each plane's inliers are split into runs along the
 wall where they leave a gap, so two collinear walls stay two segments. A plane is n.p + d = 0, |n| = 1.
 """
@@ -55,42 +54,32 @@ class FitConfig:
     """Inliers further apart than this along the wall start a new segment."""
     merge_angle_deg: float = 5.0
     merge_distance: float = 0.2
-    """Runs of faces this parallel and this close to a wall's plane are layers of that wall and join it. Every
-    600-step small-scene export had small second sheets 9 to 15 cm beside its walls, drawn as doubled walls in the
-    floor plan: at 0.1 its six exports had 8 to 10 segments for their 5 or 6 walls, at 0.2 5 to 8, the wall
-    directions and offsets the same (2.75 against 2.76 cm)."""
+    """Runs of faces this parallel and this close to a wall's plane are layers of that wall and join it: a short
+    training leaves second sheets a few cm beside its walls, which would otherwise be drawn as doubled walls."""
     max_planes: int = 32
     iterations: int = 2000
     sample: int = 20000
     """RANSAC hypotheses are scored on at most this many faces of the pool (inliers: all of them)."""
     patience: int = 30
     """Stop after this many plane fits in a row that yield no segment: on a mesh whose walls are several layers
-    thick, fragments of the big walls' layers win RANSAC many times before a small wall's plane does (the rotated
-    small scene's 1.4 m cut corner: found after 30, not after 16)."""
+    thick, fragments of the big walls' layers win RANSAC many times before a small wall's plane does."""
     refine_iterations: int = 3
     refine_band: float = 2.0
     """Each RANSAC plane is refitted (area-weighted least squares) this often to the cells within refine_band x
     distance of it before its inliers are taken: the plane moves to the middle of a surface thicker than the
-    inlier band instead of staying on the slice the hypothesis cut (urban-small: 8 of 14 facade directions
-    within 2 deg against 6 without)."""
+    inlier band instead of staying on the slice the hypothesis cut."""
     consume_band: float = 3.0
     """Each wall run takes out of the pool, besides its members, the cells within consume_band x distance of its
     plane that face it and lie along it: the rest of the wall's thickness. They do not join its fit. Left in the
-    pool, they won later fits as slanted second segments of the same wall (urban-small, 4 RANSAC seeds: 9.25 of 14
-    per-building facade directions within 2 deg on average against 8.0 with the inlier band alone; 2 x distance: 8.75;
-    joining the slab to the fit: 8.3). It costs the walls' offsets a little: on 6 small-scene exports their mean
-    error is 2.76 against 2.37 cm (the plane stays on its slice of the slab; moving it to the slab's middle gave
-    2.60 indoors and worse on the city block). 1 takes the members only."""
+    pool, they win later fits as slanted second segments of the same wall. The plane stays on its slice of the
+    slab, which costs the walls' offsets a little. 1 takes the members only."""
     direction_band: float = 3.0
     direction_trim: float = 1.0
     """Each segment's normal is refitted to its wall's slab: the wall cells within direction_band x distance of
     its plane that face it, along its extent less `gap` at each end (the corners, where the neighbouring walls'
     cells lie), then twice to those within direction_trim x distance of the refitted plane; the offset stays the
-    members'. The members are one inlier slice of a slab a few bands thick, which can cross it diagonally.
-    Exported with it: urban-small 13 of 14 per-building facade directions within 2 deg (10 without; refits over 4
-    RANSAC seeds 11.5 against 9.25, 5 bands and a 1.5 trim 10.5), six small-scene trainings 19 of 19 wall
-    directions (18), the mean wall offset error the same (2.56 against 2.55 cm). It can also land on one of two
-    sheets crossing at 3 deg (1.2 deg off where the layer merge alone gives 0.1). 0 = off."""
+    members'. The members are one inlier slice of a slab a few bands thick, which can cross it diagonally; the
+    slab's direction is the wall's. 0 = off."""
     direction_merge_deg: float = 3.0
     """Wall segments of one wall group whose azimuths lie within this of a wall direction's count towards it
     (structure.json 'wall_directions'); the rest start directions of their own."""
@@ -99,16 +88,15 @@ class FitConfig:
     meet at its corners; the buildings of a block stand apart, each at its own yaw)."""
     group_merge_deg: float = 1.0
     """Directions of different wall groups within this of each other are one direction (the buildings of a
-    street grid); further apart they stay two (urban-small: two pairs of buildings 1.8 deg apart)."""
+    street grid); further apart they stay two (buildings a couple of degrees apart are two directions)."""
     square_deg: float = 10.0
     """A wall direction within this of square to a direction of its own wall group with square_support times its
     support or more is set square to it: a building's or room's walls mostly meet at right angles, and a side seen
-    end-on or through a few metres of mesh takes its direction from the well-seen side it meets (urban-small: the
-    side of building 0 seen end-on, 3.2 m^2 of mesh, 4.08 -> 1.35 deg off). Chamfers (39 deg and more off square)
-    and cut corners keep their own. 0 = off."""
+    end-on or through a few metres of mesh takes its direction from the well-seen side it meets. Chamfers and cut
+    corners (further than square_deg off square) keep their own. 0 = off."""
     square_support: float = 4.0
-    """How much more support the direction a weak one is squared to needs (at 2, urban-small's building 4 squared
-    its well-fitted 15.7 m^2 side to a 32.1 m^2 slab fitted 5.3 deg off)."""
+    """How much more support the direction a weak one is squared to needs: a lower ratio lets a well-fitted side
+    be squared to a larger but badly fitted slab."""
     sample_faces: int = 200_000
     """The fits run on at most this many faces of the mesh, drawn uniformly at random (seeded) and each weighted
     by its area times faces / sample_faces: an unbiased sample of the surface whose size, and so the fits' time
@@ -120,7 +108,7 @@ class FitConfig:
 
     def for_voxel(self, voxel: float) -> "FitConfig":
         """These thresholds for a mesh fused at `voxel`: lengths scaled by voxel / REFERENCE_VOXEL, areas by
-        its square (a city block's 2.8 cm voxels: 8.4 cm inlier band and cells, 0.84 m gaps, 1.6 m^2 walls)."""
+        its square."""
         k = voxel / REFERENCE_VOXEL
         return replace(self, distance=self.distance * k, cell=self.cell * k, gap=self.gap * k,
                        merge_distance=self.merge_distance * k, group_link=self.group_link * k,
